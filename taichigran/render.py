@@ -1,0 +1,361 @@
+"""Seeing the wavefield: snapshots and movies of a run's frames, off-screen (Liu & Hu, Fig. 4(a)/(b)).
+
+``render_run`` reads ``frames.npz`` of a run folder (``t`` [nf] s; ``velocity``, ``displacement``
+[nf, N, 2] m/s and m; ``xy`` [N, 2] m, rest positions; ``radius`` [N] m; ``boundary`` [N]; ``box`` [4]
+m) and writes, into the same folder:
+
+- ``snapshot_<field>_<t in us>us.png``: one frame with its colour bar and time (palette PNG);
+- ``movie_<field>.gif|.mp4|.png`` (the ``.png`` movie is an animated PNG), encoded in a background
+  thread while the frames are coloured;
+- with ``vtk=True``: ``wavefield.pvd`` and ``vtk/wavefield_<k>.vtu`` (``taichigran.vtk``).
+
+Fields: ``vmag`` |v| (default), ``vx``, ``vy`` (m/s); ``umag`` |u|, ``ux``, ``uy`` (m). The colour scale
+is fixed over the whole movie so that decay shows: log over 3 decades below the 99.5th percentile of
+all frames for magnitudes, symmetric linear for signed components (``taichigran.raster``).
+``compare_runs`` (paper Fig. 4) lives in ``taichigran.figures``, ``LiveView`` in ``taichigran.live``;
+both are re-exported here. Writing the same run with the same options gives the same bytes (PNG, GIF).
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import queue
+import sys
+import tempfile
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+
+FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
+              "receiver_ids", "box")
+FORMATS = ("gif", "mp4", "png")
+
+
+def load_npz(path, keys) -> dict:
+    """The arrays ``keys`` of an .npz file as a dict; UserError naming the file if it is missing,
+    unreadable or lacks a key."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise UserError(f"{path.parent}: no such run folder")
+    if not path.is_file():
+        raise UserError(f"{path}: not found (is {path.parent} a finished run folder?)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise UserError(f"{path}: missing array(s) {', '.join(missing)}; "
+                                f"expected {', '.join(keys)}")
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
+        raise UserError(f"{path}: not a readable .npz file ({err})") from None
+
+
+def load_frames(run_dir) -> dict:
+    """frames.npz of ``run_dir``, checked for consistent shapes."""
+    path = Path(run_dir) / "frames.npz"
+    f = load_npz(path, FRAME_KEYS)
+    nf, n = len(f["t"]), len(f["xy"])
+    want = {"velocity": (nf, n, 2), "displacement": (nf, n, 2), "xy": (n, 2), "radius": (n,),
+            "boundary": (n,), "box": (4,)}
+    for k, shape in want.items():
+        if f[k].shape != shape:
+            raise UserError(f"{path}: array {k} has shape {f[k].shape}, expected {shape} "
+                            f"(nf={nf} frames, N={n} grains)")
+    if nf == 0 or n == 0:
+        raise UserError(f"{path}: holds {nf} frames of {n} grains; nothing to draw")
+    return f
+
+
+def time_label(t: float) -> str:
+    """Time in µs for file names: 1.25e-05 -> '12.5'."""
+    return f"{t * 1e6:.2f}".rstrip("0").rstrip(".")
+
+
+def _frame_indices(t, times, path):
+    """Index of the frame nearest each requested time (s); times off the record are an error."""
+    t = np.asarray(t, float)
+    half = 0.5 * (np.median(np.diff(t)) if len(t) > 1 else 0.0)
+    out = []
+    for tk in times:
+        if not (t[0] - half - 1e-15 <= tk <= t[-1] + half + 1e-15):
+            raise UserError(f"{path}: snapshot time {tk:g} s is outside the frames "
+                            f"({t[0]:g} .. {t[-1]:g} s)")
+        k = int(np.argmin(np.abs(t - tk)))
+        if k not in out:
+            out.append(k)
+    return out
+
+
+def scale_samples(frames, field, max_values=20_000_000):
+    """Field values of (a stride of) all frames, for the movie's fixed colour scale."""
+    from .raster import field_values
+
+    nf, n = frames["velocity"].shape[:2]
+    stride = max(1, int(np.ceil(nf * n / max_values)))
+    return np.concatenate([field_values(field, frames["velocity"][k], frames["displacement"][k])
+                           for k in range(0, nf, stride)])
+
+
+def _pil(frame, palette):
+    from PIL import Image
+
+    img = Image.fromarray(frame, "P")
+    img.putpalette(palette.ravel().tolist())
+    return img
+
+
+def save_png(path, frame, palette) -> Path:
+    """A palette frame uint8 [H, W] as a palette PNG, atomically."""
+    from .io import _atomic
+
+    img = _pil(frame, palette)
+    return _atomic(path, lambda fh: img.save(fh, format="PNG"))
+
+
+def have_ffmpeg() -> bool:
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
+
+
+class MovieWriter:
+    """Encode palette frames into ``path`` (.gif, .mp4 or animated .png) in a background thread.
+
+    ``put(frame)`` queues a frame (uint8 [H, W] palette indices); ``close()`` waits for the encoder,
+    moves the finished file into place and returns its path. GIF and APNG keep the frames as palette
+    images (exact colours, no dithering) and are written on close; MP4 (libx264, yuv420p, crf 23) is
+    streamed to ffmpeg as frames arrive.
+    """
+
+    def __init__(self, path, palette, fps: float = 20):
+        self.path = Path(path)
+        self.fmt = self.path.suffix.lstrip(".")
+        self.palette = palette
+        self.fps = float(fps)
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.path.suffix,
+                                         dir=self.path.parent)
+        os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp makes 0600; a movie is for sharing
+        self._queue = queue.Queue(maxsize=16)
+        self._error = None
+        self._ended = False
+        self.count = 0
+        self._thread = threading.Thread(target=self._work, daemon=True)
+        self._thread.start()
+
+    def put(self, frame):
+        if self._error is not None:
+            self._fail()
+        self._queue.put(frame)
+        self.count += 1
+
+    def _work(self):
+        try:
+            if self.fmt == "mp4":
+                import imageio.v2 as imageio
+
+                writer = imageio.get_writer(self._tmp, format="FFMPEG", mode="I", fps=self.fps,
+                                            codec="libx264", pixelformat="yuv420p", quality=None,
+                                            macro_block_size=2, ffmpeg_log_level="error",
+                                            output_params=["-crf", "23", "-preset", "veryfast"])
+                try:
+                    while (frame := self._next()) is not None:
+                        writer.append_data(self.palette[frame])
+                finally:
+                    writer.close()
+            else:
+                images = []
+                while (frame := self._next()) is not None:
+                    images.append(_pil(frame, self.palette))
+                if images:
+                    ms = int(round(1000.0 / self.fps))
+                    fmt = "GIF" if self.fmt == "gif" else "PNG"
+                    extra = {"optimize": False} if fmt == "GIF" else {}
+                    images[0].save(self._tmp, format=fmt, save_all=True, append_images=images[1:],
+                                   duration=ms, loop=0, **extra)
+        except BaseException as err:  # reported by put/close in the caller's thread
+            self._error = err
+            while not self._ended:  # drain until close/abort, so that put() never blocks
+                self._next()
+
+    def _next(self):
+        frame = self._queue.get()
+        self._ended = frame is None
+        return frame
+
+    def _fail(self):
+        if os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+        raise UserError(f"{self.path}: movie encoding failed ({self._error})")
+
+    def close(self) -> Path:
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            self._fail()
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self):
+        self._queue.put(None)
+        self._thread.join()
+        if os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+
+
+def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_times=None,
+               vtk=False, progress=True, scale=None, vmax=None, cmap=None, movie=True) -> list[Path]:
+    """Snapshots and a movie of the frames in ``run_dir`` (see the module docstring).
+
+    snapshot_times: times in s (the nearest frame is drawn); default: 1/4, 1/2, 3/4 and the end of
+    the record. fmt: "gif", "mp4" (needs imageio-ffmpeg; otherwise a one-line note and a GIF) or
+    "png" (animated PNG). size: the longer side of the wavefield image in px (the colour bar is added
+    at the right). scale: "log", "linear" or "symmetric" (default by field); vmax: top of the scale;
+    cmap: a matplotlib colour map. Returns the paths written.
+    """
+    from .raster import ColourScale, FrameComposer, Raster, field_values, frame_extent
+
+    run_dir = Path(run_dir)
+    if fmt not in FORMATS:
+        raise UserError(f"movie format {fmt!r} is not known; choose one of {', '.join(FORMATS)}")
+    if not fps > 0:
+        raise UserError(f"frame rate {fps} must be > 0")
+    frames = load_frames(run_dir)
+    t = frames["t"]
+    nf = len(t)
+    if snapshot_times is None:
+        snapshot_times = [t[0] + q * (t[-1] - t[0]) for q in (0.25, 0.5, 0.75, 1.0)]
+    snaps = _frame_indices(t, snapshot_times, run_dir / "frames.npz")
+    sc = ColourScale.for_field(field, scale_samples(frames, field), scale=scale, vmax=vmax,
+                               cmap=cmap)
+    raster = Raster(frames["xy"], frames["radius"],
+                    frame_extent(frames["xy"], frames["radius"], frames["box"]), size)
+    comp = FrameComposer(sc, *raster.shape)
+    palette = sc.palette()
+    written = []
+    writer = None
+    if movie:
+        if fmt == "mp4" and not have_ffmpeg():
+            print("render: MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); writing a GIF",
+                  file=sys.stderr)
+            fmt = "gif"
+        writer = MovieWriter(run_dir / f"movie_{field}.{fmt}", palette, fps)
+    ks = range(nf) if movie else snaps
+    t0 = time.perf_counter()
+    live = progress and sys.stderr.isatty()  # a counter on a terminal, one summary line in a log
+    shown = 0.0
+    busy = 0.0
+    try:
+        for n_done, k in enumerate(ks, 1):
+            a = time.perf_counter()
+            vals = field_values(field, frames["velocity"][k], frames["displacement"][k])
+            frame = comp.compose(raster.index_image(sc.index(vals)), t[k])
+            busy += time.perf_counter() - a
+            if k in snaps:
+                written.append(save_png(run_dir / f"snapshot_{field}_{time_label(t[k])}us.png",
+                                        frame, palette))
+            if writer is not None:
+                writer.put(frame)
+            if live and (time.perf_counter() - shown > 0.2 or n_done == len(ks)):
+                shown = time.perf_counter()
+                print(f"\rrender: frame {n_done}/{len(ks)}", end="", file=sys.stderr, flush=True)
+        if writer is not None:
+            written.append(writer.close())
+            writer = None
+    finally:
+        if writer is not None:
+            writer.abort()
+    if progress:
+        print(f"{chr(13) if live else ''}render: {len(ks)} frames of {raster.n} grains at {raster.shape[1]}x"
+              f"{raster.shape[0]} px, {1e3 * busy / max(len(ks), 1):.1f} ms/frame to colour, "
+              f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)
+    if vtk:
+        from .vtk import write_vtk_series
+
+        written += write_vtk_series(run_dir, frames, progress=progress)
+    return written
+
+
+def compare_runs(run_a, run_b, out_dir=None, **kwargs) -> list[Path]:
+    """Paper Fig. 4 for two runs; see ``taichigran.figures.compare_runs``."""
+    from .figures import compare_runs as _compare
+
+    return _compare(run_a, run_b, out_dir, **kwargs)
+
+
+def __getattr__(name):
+    if name == "LiveView":
+        from .live import LiveView
+
+        return LiveView
+    raise AttributeError(name)
+
+
+def _times(text):
+    try:
+        return [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise UserError(f"--times {text!r}: give times in s separated by commas, e.g. 1e-5,2e-5") \
+            from None
+
+
+def _render_cli(args):
+    from .raster import FIELDS  # noqa: F401  (cheap; keeps the choices in one place)
+
+    paths = render_run(args.run_dir, field=args.field, fmt=args.format, fps=args.fps,
+                       size=args.size, vtk=args.vtk, progress=not args.quiet, scale=args.scale,
+                       vmax=args.vmax, cmap=args.cmap,
+                       snapshot_times=_times(args.times) if args.times else None)
+    for p in paths:
+        if p.suffix != ".vtu":
+            print(p)
+    return 0
+
+
+def _compare_cli(args):
+    for p in compare_runs(args.run_a, args.run_b, args.out, time=args.time):
+        print(p)
+    return 0
+
+
+def add_cli(subparsers):
+    fields = ("vmag", "vx", "vy", "umag", "ux", "uy")
+    p = subparsers.add_parser(
+        "render", help="snapshots and a movie of a run's frames (off-screen)",
+        description="Draw the frames saved in RUN_DIR/frames.npz: PNG snapshots with a colour bar "
+        "and a movie, written into RUN_DIR. Times in s.")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--field", choices=fields, default="vmag",
+                   help="vmag |v|, vx, vy (m/s); umag |u|, ux, uy (m); default vmag")
+    p.add_argument("--format", choices=FORMATS, default="gif",
+                   help="movie format (png: animated PNG; mp4 needs imageio-ffmpeg); default gif")
+    p.add_argument("--fps", type=float, default=20, help="movie frames per second (default 20)")
+    p.add_argument("--size", type=int, default=512,
+                   help="longer side of the wavefield image in px (default 512)")
+    p.add_argument("--times", help="snapshot times in s, comma-separated (default: 1/4, 1/2, 3/4, "
+                   "end of the record)")
+    p.add_argument("--scale", choices=("log", "linear", "symmetric"),
+                   help="colour scale (default: log for magnitudes, symmetric for components)")
+    p.add_argument("--vmax", type=float, help="top of the colour scale (default: 99.5th percentile)")
+    p.add_argument("--cmap", help="matplotlib colour map (default inferno / RdBu_r)")
+    p.add_argument("--vtk", action="store_true",
+                   help="also write a ParaView .vtu series with a .pvd index (needs meshio)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_render_cli)
+
+    c = subparsers.add_parser(
+        "compare", help="paper Fig. 4: two runs side by side and Receiver 1 overlaid",
+        description="Fig. 4(a)/(b): the wavefields of RUN_A and RUN_B at the same time (axes in mm, "
+        "source, receivers, boundary grains in red); Fig. 4(c): Receiver 1 velocity (x) of both runs "
+        "with the reflected arrival marked.")
+    c.add_argument("run_a", metavar="RUN_A")
+    c.add_argument("run_b", metavar="RUN_B")
+    c.add_argument("--out", help="output folder (default: RUN_A/../compare_<A>_<B>)")
+    c.add_argument("--time", type=float,
+                   help="snapshot time in s (default: the reflected arrival at Receiver 1)")
+    c.set_defaults(func=_compare_cli)

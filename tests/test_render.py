@@ -1,0 +1,255 @@
+"""Rendering: rasteriser, colour scales, snapshots, movies, VTK, Fig. 4 comparison, live-view fallback.
+
+All headless (no DISPLAY), on synthetic run folders built from a small triangular lattice.
+"""
+import argparse
+import importlib.util
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from taichigran.errors import UserError
+from taichigran.raster import N_COLOURS, ColourScale, Raster, field_values
+from taichigran.render import load_frames, render_run
+
+D = 0.7e-3  # grain diameter (m)
+C = 300.0   # pulse speed of the synthetic wave (m/s)
+
+
+def lattice(nx=14, ny=10, d=D):
+    """Triangular lattice: centres [N, 2] (m), radii [N] (m), box (x0, y0, x1, y1) (m)."""
+    j, i = np.divmod(np.arange(nx * ny), nx)
+    xy = np.stack([(i + 0.5 * (j % 2) + 0.5) * d, (j * np.sqrt(3) / 2 + 0.5) * d], axis=1)
+    box = np.array([0.0, 0.0, (nx + 0.5) * d, ((ny - 1) * np.sqrt(3) / 2 + 1) * d])
+    return xy, np.full(len(xy), d / 2), box
+
+
+def make_run(path, nf=6, kind="rigid", reflect=1.0, nx=14, ny=10):
+    """A run folder with frames.npz (an expanding ring pulse), traces.npz and summary.json; the
+    reflection off the right wall (amplitude ``reflect``) reaches Receiver 1 after the direct pulse."""
+    path.mkdir(parents=True, exist_ok=True)
+    xy, r, box = lattice(nx, ny)
+    n = len(xy)
+    src = int(np.argmin(np.hypot(*(xy - box.reshape(2, 2).mean(0)).T)))
+    t = np.linspace(0.0, 12e-6, nf)
+    dist = np.hypot(*(xy - xy[src]).T)
+    unit = (xy - xy[src]) / np.maximum(dist, 1e-12)[:, None]
+    amp = 1e-3 * np.exp(-(((dist[None] - C * t[:, None]) / (1.5 * D)) ** 2))
+    vel = (amp[..., None] * unit[None]).astype(np.float32)
+    vel[:, src] = 0.0  # a quiet grain: zero velocity renders at the bottom of the scale
+    disp = (np.cumsum(vel, axis=0) * (t[1] - t[0])).astype(np.float32)
+    boundary = np.zeros(n, np.int8)
+    edge = (xy[:, 0] < D) | (xy[:, 0] > box[2] - D) | (xy[:, 1] < D) | (xy[:, 1] > box[3] - D)
+    boundary[edge] = 2 if kind == "rigid" else 1
+    rec = np.array([int(np.argmin(np.hypot(*(xy - xy[src] - [3 * D, 0]).T))),
+                    int(np.argmin(np.hypot(*(xy - xy[src] - [0, 2 * D]).T)))])
+    np.savez_compressed(path / "frames.npz", t=t, velocity=vel, displacement=disp, xy=xy, radius=r,
+                        boundary=boundary, source_id=src, receiver_ids=rec, box=box)
+    tt = np.linspace(0, 40e-6, 400)
+    d1 = dist[rec[0]]
+    wall = 2 * (box[2] - xy[src, 0]) - d1
+    pulse = lambda tc: np.exp(-(((tt - tc) / 1e-6) ** 2))  # noqa: E731
+    vx = 1e-3 * (pulse(d1 / C) + reflect * pulse(wall / C))
+    tv = np.zeros((2, len(tt), 2))
+    tv[0, :, 0] = vx
+    np.savez_compressed(path / "traces.npz", t=tt, velocity=tv, receiver_xy=xy[rec],
+                        receiver_grain_xy=xy[rec], receiver_ids=rec, receiver_group=[0, 0],
+                        receiver_distance=dist[rec], source_xy=xy[src], source_id=src,
+                        frequency=1e5)
+    (path / "summary.json").write_text(json.dumps({"scene": {"name": kind, "boundary": {"kind": kind}},
+                                                   "box": box.tolist()}))
+    return path, wall / C
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    return make_run(tmp_path_factory.mktemp("rigid") / "rigid")[0]
+
+
+def centre_pixels(raster, xy):
+    col, row = raster.to_pixel(xy)
+    return np.floor(row).astype(int), np.floor(col).astype(int)
+
+
+def test_raster_has_requested_size():
+    xy, r, box = lattice()
+    wide = Raster(xy, r, tuple(box), size=96)
+    assert wide.shape[1] == 96 and wide.shape[0] % 2 == 0 and wide.shape[0] < 96
+    square = Raster(xy, r, (0.0, 0.0, 0.02, 0.02), size=64)
+    assert square.shape == (64, 64)
+    tall = Raster(xy[:, ::-1], r, (0.0, 0.0, box[3], box[2]), size=80)
+    assert tall.shape[0] == 80 and tall.shape[1] < 80
+
+
+def test_centre_pixel_carries_grain_value(run):
+    f = load_frames(run)
+    k = 3
+    raster = Raster(f["xy"], f["radius"], tuple(f["box"]), size=256)
+    for field in ("vmag", "vx", "umag"):
+        vals = field_values(field, f["velocity"][k], f["displacement"][k])
+        sc = ColourScale.for_field(field, vals)
+        img = sc.palette()[raster.index_image(sc.index(vals))]
+        rows, cols = centre_pixels(raster, f["xy"])
+        got = img[rows, cols].astype(int)
+        import matplotlib
+
+        want = np.round(matplotlib.colormaps[sc.cmap](sc.normalise(vals))[:, :3] * 255)
+        # one colour-map bin (1/250 of the axis) at most between the pixel and the exact colour
+        step = np.abs(np.diff(sc.palette()[:N_COLOURS].astype(int), axis=0)).max()
+        assert np.abs(got - want).max() <= step + 1, field
+        assert (img[rows, cols] == sc.palette()[sc.index(vals)]).all()
+
+
+def test_zero_velocity_is_bottom_of_scale(run):
+    f = load_frames(run)
+    raster = Raster(f["xy"], f["radius"], tuple(f["box"]), size=128)
+    vals = field_values("vmag", f["velocity"][2], f["displacement"][2])
+    sc = ColourScale.for_field("vmag", vals)
+    idx = raster.index_image(sc.index(vals))
+    src = int(f["source_id"])
+    assert vals[src] == 0.0
+    rows, cols = centre_pixels(raster, f["xy"][src:src + 1])
+    assert idx[rows[0], cols[0]] == 0
+    assert (sc.palette()[0] == np.round(np.array(
+        __import__("matplotlib").colormaps[sc.cmap](0.5 / N_COLOURS)[:3]) * 255)).all()
+    # a symmetric scale puts zero in the middle instead
+    sym = ColourScale.for_field("vx", f["velocity"][2][:, 0])
+    assert abs(int(sym.index(0.0)) - N_COLOURS // 2) <= 1
+
+
+@pytest.mark.parametrize("fmt", ["gif", "png", "mp4"])
+def test_movie_has_all_frames(tmp_path, fmt):
+    if fmt == "mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
+        pytest.skip("imageio-ffmpeg not installed: MP4 falls back to GIF")
+    run, _ = make_run(tmp_path / "r", nf=7)
+    paths = render_run(run, fmt=fmt, size=64, progress=False, fps=10)
+    movie = run / f"movie_vmag.{fmt}"
+    assert movie in paths
+    if fmt == "mp4":
+        import imageio.v2 as imageio
+
+        with imageio.get_reader(movie, format="FFMPEG") as rd:
+            assert rd.count_frames() == 7
+    else:
+        frames = iio.imread(movie, index=None)
+        assert frames.shape[0] == 7
+    assert not list(run.glob(".*"))  # no temporary files left behind
+
+
+def test_snapshots_are_reproducible(tmp_path):
+    run, _ = make_run(tmp_path / "r", nf=5)
+    first = render_run(run, size=96, progress=False, snapshot_times=[6e-6])
+    snap = run / "snapshot_vmag_6us.png"
+    assert snap in first
+    data = {p: p.read_bytes() for p in first}
+    second = render_run(run, size=96, progress=False, snapshot_times=[6e-6])
+    assert first == second
+    assert all(p.read_bytes() == data[p] for p in second)
+    img = iio.imread(snap)
+    f = load_frames(run)
+    h, w = Raster(f["xy"], f["radius"], tuple(f["box"]), size=96).shape
+    assert w == 96 and img.shape[0] == h and img.shape[1] > w  # the colour bar is at the right
+    # the snapshot is the movie frame at that time
+    movie = iio.imread(run / "movie_vmag.gif", index=None)
+    assert np.array_equal(movie[2][..., :3], img[..., :3])
+
+
+def test_default_snapshots_and_field_options(tmp_path):
+    run, _ = make_run(tmp_path / "r", nf=5)
+    paths = render_run(run, field="vx", size=64, progress=False, movie=False)
+    names = sorted(p.name for p in paths)
+    assert names == ["snapshot_vx_12us.png", "snapshot_vx_3us.png", "snapshot_vx_6us.png",
+                     "snapshot_vx_9us.png"]
+    with pytest.raises(UserError, match="outside the frames"):
+        render_run(run, size=64, progress=False, snapshot_times=[1.0])
+    with pytest.raises(UserError, match="field"):
+        render_run(run, field="speed", progress=False)
+    with pytest.raises(UserError, match="format"):
+        render_run(run, fmt="avi", progress=False)
+
+
+def test_broken_run_folders_are_user_errors(tmp_path):
+    with pytest.raises(UserError, match="no such run folder"):
+        render_run(tmp_path / "missing", progress=False)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="frames.npz: not found"):
+        render_run(tmp_path / "empty", progress=False)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "frames.npz").write_bytes(b"not a zip")
+    with pytest.raises(UserError, match="not a readable .npz"):
+        render_run(bad, progress=False)
+    np.savez(bad / "frames.npz", t=np.zeros(2))
+    with pytest.raises(UserError, match="missing array"):
+        render_run(bad, progress=False)
+    run, _ = make_run(tmp_path / "r", nf=3)
+    with np.load(run / "frames.npz") as z:
+        arrays = dict(z)
+    arrays["velocity"] = arrays["velocity"][:, :-1]
+    np.savez(run / "frames.npz", **arrays)
+    with pytest.raises(UserError, match="velocity has shape"):
+        render_run(run, progress=False)
+
+
+def test_live_view_without_display(monkeypatch, capsys):
+    from taichigran.render import LiveView
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    xy, r, box = lattice()
+    assert LiveView.open(box, xy, r) is None
+    assert capsys.readouterr().err.strip() == "no display: rendering off-screen"
+
+
+def test_vtk_series_reads_back(tmp_path):
+    meshio = pytest.importorskip("meshio", reason="meshio not installed: --vtk says how to")
+    from taichigran.vtk import read_pvd
+
+    run, _ = make_run(tmp_path / "r", nf=4)
+    paths = render_run(run, size=48, progress=False, vtk=True, movie=False, snapshot_times=[0.0])
+    pvd = run / "wavefield.pvd"
+    assert pvd in paths
+    f = load_frames(run)
+    series = read_pvd(pvd)
+    assert np.allclose([t for t, _ in series], f["t"], rtol=1e-8, atol=0)
+    for k, (_, vtu) in enumerate(series):
+        mesh = meshio.read(vtu)
+        assert mesh.points.shape == (len(f["xy"]), 3)
+        assert np.allclose(mesh.points[:, :2], f["xy"])
+        assert np.array_equal(mesh.point_data["velocity"][:, :2], f["velocity"][k])
+        assert mesh.point_data["marker"][int(f["source_id"])] == 1
+
+
+def test_compare_runs_fig4(tmp_path):
+    from taichigran.figures import receiver_one, reflected_arrival
+    from taichigran.render import compare_runs
+
+    rigid, t_wall = make_run(tmp_path / "rigid", nf=6, kind="rigid", reflect=1.0)
+    absorbing, _ = make_run(tmp_path / "absorbing", nf=6, kind="absorbing", reflect=0.05)
+    with np.load(rigid / "traces.npz") as a, np.load(absorbing / "traces.npz") as b:
+        assert receiver_one(a["receiver_grain_xy"], a["source_xy"]) == 0
+        t_refl = reflected_arrival(a["t"], a["velocity"][0, :, 0], b["t"], b["velocity"][0, :, 0])
+    assert t_refl == pytest.approx(t_wall, abs=2.5e-6)  # the onset, before the reflected peak
+    assert t_refl < t_wall
+    paths = compare_runs(rigid, absorbing, tmp_path / "cmp")
+    assert [p.name for p in paths] == ["fig4ab_wavefield.png", "fig4c_receiver1.png"]
+    assert all(iio.imread(p).shape[0] > 300 for p in paths)
+    with pytest.raises(UserError, match="traces.npz: not found"):
+        (absorbing / "traces.npz").unlink()
+        compare_runs(rigid, absorbing, tmp_path / "cmp")
+
+
+def test_cli_verbs(tmp_path, capsys):
+    from taichigran import render
+
+    run, _ = make_run(tmp_path / "r", nf=3)
+    parser = argparse.ArgumentParser()
+    render.add_cli(parser.add_subparsers(dest="verb"))
+    args = parser.parse_args(["render", str(run), "--size", "48", "--format", "png", "--quiet",
+                              "--times", "0,1.2e-5"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out.split()
+    assert sorted(out) == sorted(str(run / n) for n in
+                                 ("snapshot_vmag_0us.png", "snapshot_vmag_12us.png", "movie_vmag.png"))
