@@ -1,0 +1,99 @@
+"""First arrivals and the wave speed they measure. NumPy/SciPy only.
+
+The lattice is dispersive at the paper's 400 kHz (PHYSICS.md): a broadband pulse spreads, and its
+envelope peak drifts. So the arrival is picked on the trace band-passed around the source frequency
+(a zero-phase Gaussian filter, standard deviation BANDWIDTH x f): the first peak of the vector
+envelope sqrt(|H vx|^2 + |H vy|^2) (H: analytic signal) that reaches half the envelope's maximum.
+That peak travels at the group velocity at the source frequency, which Eq. 10 gives only in the
+long-wavelength limit. The speed is d / (t_arrival - delay): the band-passed Ricker force is
+symmetric about t = delay. P is measured on receivers within 22.5 degrees of the force axis, S
+within 22.5 degrees of its normal; with rigid walls only the part of a trace before the first
+reflection can arrive is searched.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.signal import hilbert
+
+
+BANDWIDTH = 0.2      # relative standard deviation of the Gaussian band-pass
+
+
+def band_pass(t: np.ndarray, velocity: np.ndarray, frequency: float, bandwidth: float = BANDWIDTH):
+    """Zero-phase Gaussian band-pass of traces [..., nt, 2] around `frequency` (Hz)."""
+    nt = len(t)
+    nfft = 4 * nt                     # zero padding: no wrap-around of the filtered pulse
+    f = np.fft.rfftfreq(nfft, t[1] - t[0])
+    gain = np.exp(-0.5 * ((f - frequency) / (bandwidth * frequency)) ** 2)
+    spec = np.fft.rfft(velocity, nfft, axis=-2) * gain[:, None]
+    return np.fft.irfft(spec, nfft, axis=-2)[..., :nt, :]
+
+
+def envelope(velocity: np.ndarray) -> np.ndarray:
+    """Vector envelope [..., nt] of velocity traces [..., nt, 2] (m/s)."""
+    a = hilbert(velocity, axis=-2)
+    return np.sqrt(np.sum(np.abs(a) ** 2, axis=-1))
+
+
+def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_max: float | None = None) -> float:
+    """Arrival time (s) of the band-passed direct wave: the first envelope peak before t_max that
+    reaches half the largest, refined by a parabola through the three samples around it."""
+    env = envelope(band_pass(t, velocity, frequency))
+    last = len(t) if t_max is None else int(np.searchsorted(t, t_max))
+    env = env[: max(min(last, len(t)), 3)]
+    peaks = np.nonzero((env[1:-1] >= env[:-2]) & (env[1:-1] > env[2:]))[0] + 1
+    peaks = peaks[env[peaks] >= 0.5 * env.max()]
+    k = int(peaks[0]) if len(peaks) else int(np.argmax(env))
+    if 0 < k < len(t) - 1:
+        y0, y1, y2 = env[k - 1], env[k], env[k + 1]
+        den = y0 - 2 * y1 + y2
+        shift = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+        return float(t[k] + np.clip(shift, -1, 1) * (t[1] - t[0]))
+    return float(t[k])
+
+
+def first_reflection_distance(source, receiver, box) -> float:
+    """Shortest path (m) from the source to the receiver via one wall of the box (x0, y0, x1, y1)."""
+    x0, y0, x1, y1 = box
+    sx, sy = source
+    images = [(2 * x0 - sx, sy), (2 * x1 - sx, sy), (sx, 2 * y0 - sy), (sx, 2 * y1 - sy)]
+    return min(math.dist(im, receiver) for im in images)
+
+
+def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, *, box=None,
+            v_max=None) -> dict:
+    """Measured P and S group speeds (m/s, or None) from traces [n, nt, 2] at `frequency` (Hz).
+    With rigid walls (`box`), only the part of each trace before the first reflection (at the
+    fastest speed `v_max`, less one source period) is searched for the direct wave."""
+    source_xy = np.asarray(source_xy, float)
+    rel = np.asarray(receiver_xy, float) - source_xy
+    dist = np.linalg.norm(rel, axis=1)
+    axis = np.asarray(direction, float)
+    cos = np.abs(rel @ axis) / np.maximum(dist, 1e-300)
+    out = {"method": f"first envelope peak of the traces band-passed at {frequency:g} Hz "
+                     f"(Gaussian, sd {BANDWIDTH:g} f): the group velocity there", "picks": []}
+    for wave, chosen in (("vp", cos >= math.cos(math.radians(22.5))),
+                         ("vs", cos <= math.sin(math.radians(22.5)))):
+        idx = np.nonzero(chosen & (dist > 0))[0]
+        if len(idx) == 0:
+            out[wave] = None
+            continue
+        picks = []
+        for i in idx:
+            t_max = None
+            if box is not None and v_max:
+                t_max = delay + first_reflection_distance(source_xy, receiver_xy[i], box) / v_max
+            picks.append(pick(t, velocity[i], frequency, t_max))
+        picks = np.array(picks)
+        d = dist[idx]
+        speeds = d / np.maximum(picks - delay, 1e-300)
+        out[wave] = float(np.mean(speeds))
+        if np.ptp(d) > 0.1 * d.max():          # two or more distances: the slope needs no delay
+            slope = np.polyfit(d, picks, 1)[0]
+            out[f"{wave}_slope"] = float(1 / slope) if slope > 0 else None
+        out["picks"] += [{"receiver": int(i), "wave": wave[1].upper(), "distance": float(di),
+                          "t_arrival": float(ti), "speed": float(vi)}
+                         for i, di, ti, vi in zip(idx, d, picks, speeds)]
+    return out

@@ -1,0 +1,169 @@
+"""The model: everything that does not change during a run, laid out for the kernels (NumPy arrays;
+`solver` copies them into Taichi fields). Built from a scene and its packing.
+
+Per grain i (N grains): `mass` [N] (kg), `inertia` [N] (kg m^2, disks: m R^2 / 2), `radius` [N] (m),
+`wall_k` [N, 2] (N/m, stiffness of the rigid walls a grain touches, along x and y), `damping` [N, 2]
+(kg/s, boundary dashpots along x and y), `boundary` [N] (0 interior, 1 absorbing, 2 rigid wall).
+Per contact slot (i, s), S slots per grain, padded with -1: `neighbour` [N, S], `normal` [N, S, 2]
+(unit vector from i to the neighbour at rest), `overlap` [N, S] (m, rest overlap, contact law only).
+Each contact appears twice, once from each side: forces are gathered per grain, without atomics.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from . import theory
+from .packing import CONTACT_TOLERANCE, Packing
+
+
+@dataclass
+class Model:
+    packing: Packing
+    mass: np.ndarray
+    inertia: np.ndarray
+    radius: np.ndarray
+    neighbour: np.ndarray
+    normal: np.ndarray
+    overlap: np.ndarray
+    wall_k: np.ndarray
+    damping: np.ndarray
+    boundary: np.ndarray
+    k_n: float
+    k_s: float
+    contact_law: str
+    source_id: int
+    receiver_ids: np.ndarray
+    dashpot_coefficient: float          # kg/s, normal dashpot of an absorbing boundary grain (0 if none)
+
+    @property
+    def n(self) -> int:
+        return len(self.mass)
+
+    @property
+    def n_contacts(self) -> int:
+        return len(self.packing.contacts)
+
+    @property
+    def rotation(self) -> bool:
+        """Rotational state exists only when tangential springs do."""
+        return self.k_s > 0
+
+    @property
+    def damped(self) -> bool:
+        return bool(np.any(self.damping > 0))
+
+    @property
+    def walls(self) -> bool:
+        return bool(np.any(self.wall_k > 0))
+
+    def stiffness_matrix(self) -> sp.csr_matrix:
+        """Linearised stiffness K (dof: ux, uy per grain, then theta per grain when rotating), so that
+        the internal force is -K u and the potential energy 1/2 u.K u."""
+        n, (i, j) = self.n, self.packing.contacts.T
+        d = self.packing.xy[j] - self.packing.xy[i]
+        nrm = d / np.linalg.norm(d, axis=1)[:, None]
+        ndof = 3 * n if self.rotation else 2 * n
+        rows, cols, vals = [], [], []
+
+        def add(g_idx, g_val, k):          # K += k g g^T for the constraint row g
+            for a in range(g_idx.shape[1]):
+                for b in range(g_idx.shape[1]):
+                    rows.append(g_idx[:, a]); cols.append(g_idx[:, b])
+                    vals.append(k * g_val[:, a] * g_val[:, b])
+
+        # normal stretch s = n.(u_j - u_i)
+        idx = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], axis=1)
+        add(idx, np.concatenate([-nrm, nrm], axis=1), self.k_n)
+        if self.rotation:                  # tangential slip t.(u_j - u_i) - R_i th_i - R_j th_j
+            t = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
+            idx = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1, 2 * n + i, 2 * n + j], axis=1)
+            val = np.concatenate([-t, t, -self.radius[i, None], -self.radius[j, None]], axis=1)
+            add(idx, val, self.k_s)
+        diag = np.arange(2 * n)
+        rows.append(diag); cols.append(diag); vals.append(self.wall_k.ravel())
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(ndof, ndof))
+
+    def mass_vector(self) -> np.ndarray:
+        m = np.repeat(self.mass, 2)
+        return np.concatenate([m, self.inertia]) if self.rotation else m
+
+    def omega_max(self) -> float:
+        """Highest angular frequency of the undamped model, from the largest eigenvalue of
+        M^-1/2 K M^-1/2 (Lanczos); the critical time step is 2 / omega_max."""
+        k = self.stiffness_matrix()
+        s = sp.diags(1 / np.sqrt(self.mass_vector()))
+        a = (s @ k @ s).tocsr()
+        if a.shape[0] <= 400:
+            return math.sqrt(max(np.linalg.eigvalsh(a.toarray())[-1], 0.0))
+        try:
+            lam = spla.eigsh(a, k=1, which="LA", tol=1e-8, return_eigenvectors=False,
+                             v0=np.random.default_rng(0).standard_normal(a.shape[0]))[0]
+        except spla.ArpackNoConvergence:   # Gershgorin's bound: safe, slightly pessimistic
+            lam = float(np.max(abs(a).sum(axis=1)))
+        return math.sqrt(max(lam, 0.0))
+
+
+def build(scene, packing: Packing) -> Model:
+    mat, n = scene.material, packing.n
+    thickness = mat.thickness
+    radius = packing.radius
+    mass = mat.density * np.pi * radius ** 2 * thickness
+    inertia = 0.5 * mass * radius ** 2
+
+    # neighbour table: each contact from both sides
+    i, j = packing.contacts.T
+    both_i = np.concatenate([i, j])
+    both_j = np.concatenate([j, i])
+    both_ov = np.concatenate([packing.overlap, packing.overlap])
+    order = np.argsort(both_i, kind="stable")
+    both_i, both_j, both_ov = both_i[order], both_j[order], both_ov[order]
+    counts = np.bincount(both_i, minlength=n)
+    slots = max(int(counts.max()) if len(counts) else 0, 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(both_i)) - start[both_i]
+    neighbour = np.full((n, slots), -1, np.int32)
+    normal = np.zeros((n, slots, 2))
+    overlap = np.zeros((n, slots))
+    neighbour[both_i, slot] = both_j
+    d = packing.xy[both_j] - packing.xy[both_i]
+    normal[both_i, slot] = d / np.linalg.norm(d, axis=1)[:, None]
+    overlap[both_i, slot] = both_ov + (mat.initial_overlap if mat.contact_law == "contact" else 0.0)
+
+    # boundaries: gaps to the left, bottom, right, top edges of the box
+    gaps = packing.edge_gaps()
+    wall_k = np.zeros((n, 2))
+    damping = np.zeros((n, 2))
+    boundary = np.zeros(n, np.int8)
+    axis_of_edge = (0, 1, 0, 1)            # the normal of the left/right edges is x, of bottom/top y
+    c_n = 0.0
+    kind = scene.boundary.kind
+    if kind == "rigid":                    # walls: grain-wall springs Kn on the grains touching them
+        for e, ax in enumerate(axis_of_edge):
+            touch = gaps[:, e] <= CONTACT_TOLERANCE * radius
+            wall_k[touch, ax] += mat.normal_stiffness
+            boundary[touch] = 2
+    elif kind == "absorbing":              # Eq. 11 dashpots on the outermost grains of every row/column
+        m0 = float(np.median(mass))
+        if scene.boundary.dashpot == "matched":
+            c_n = theory.matched_coefficient(mat.normal_stiffness, m0)
+            c_t = c_n / math.sqrt(3)       # Lysmer-Kuhlemeyer: tangential/normal = vS/vP
+        else:                              # Eq. 11 as printed, on the whole velocity vector
+            c_n = c_t = theory.eq11_coefficient(mat.diameter, mat.density, mat.normal_stiffness)
+        for e, ax in enumerate(axis_of_edge):
+            outer = gaps[:, e] <= radius * (1 + 1e-3)
+            damping[outer, ax] += c_n
+            damping[outer, 1 - ax] += c_t
+            boundary[outer] = 1
+
+    source_id = packing.nearest(scene.source.position)
+    receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)
+    return Model(packing=packing, mass=mass, inertia=inertia, radius=radius, neighbour=neighbour,
+                 normal=normal, overlap=overlap, wall_k=wall_k, damping=damping, boundary=boundary,
+                 k_n=mat.normal_stiffness, k_s=mat.shear_stiffness, contact_law=mat.contact_law,
+                 source_id=source_id, receiver_ids=receiver_ids, dashpot_coefficient=c_n)

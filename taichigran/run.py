@@ -1,0 +1,295 @@
+"""`python -m taichigran scene SCENE`: run a scene end to end and write its run folder.
+
+The method, in the order of the paper's Section 3: build the packing and its contact network, derive
+the time step from the model's own critical step (dt = dt_safety * 2 / omega_max), propagate the
+Ricker source, record the receivers and the energy budget, measure the wave speed from first arrivals
+against Eq. 10 and the lattice dispersion, then (when asked) fit the RTE and render the wavefield.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, arrivals, model as model_mod, packing as packing_mod, scene as scene_mod, theory
+from .errors import UserError
+from .io import save_json, save_npz
+
+# Below this many grains a second thread costs more (waking it) than it saves (MEASURED.md).
+ONE_THREAD_BELOW = 20_000
+
+
+def add_cli(sub):
+    p = sub.add_parser("scene", help="run a scene file and write its run folder",
+                       description="Run a scene (a bundled name such as rigid.toml, or a path) and "
+                       "write traces.npz, energy.npz, frames.npz and summary.json into its run folder.")
+    p.add_argument("scene", help="scene file: a bundled name (rigid.toml, absorbing.toml) or a path")
+    p.add_argument("--out", type=Path, help="run folder (default runs/<scene name>)")
+    p.add_argument("--arch", choices=scene_mod.ARCHS, help="override [run] arch")
+    p.add_argument("--precision", choices=scene_mod.PRECISIONS, help="override [run] precision")
+    p.add_argument("--duration", type=float, help="override [run] duration (s)")
+    p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                   help="override any scene key, the value in TOML syntax (repeatable)")
+    p.add_argument("--no-render", action="store_true", help="skip pictures and movies")
+    p.add_argument("--no-fit", action="store_true", help="skip the [fit] even if the scene has one")
+    p.add_argument("--show", action="store_true", help="live window where a display exists")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_cli)
+
+
+def _overrides(args) -> dict:
+    out = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or key.count(".") != 1:
+            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. run.duration=2e-5")
+        try:
+            out[key] = scene_mod.tomllib.loads(f"v = {value}")["v"]
+        except scene_mod.tomllib.TOMLDecodeError:
+            out[key] = value                       # a bare word: a string
+    for key, value in (("run.arch", args.arch), ("run.precision", args.precision),
+                       ("run.duration", args.duration)):
+        if value is not None:
+            out[key] = value
+    return out
+
+
+def _cli(args) -> int:
+    scene = scene_mod.load(args.scene, _overrides(args))
+    out = args.out or Path("runs") / scene.name
+    summary = run_scene(scene, out, render=not args.no_render, fit=not args.no_fit,
+                        progress=not args.quiet, show=args.show)
+    print(format_summary(summary, out))
+    return 0
+
+
+class Progress:
+    """One line on stderr, rewritten in place on a terminal, every quarter otherwise."""
+
+    def __init__(self, label: str, enabled: bool = True):
+        self.label, self.enabled = label, enabled
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.next_quarter = 0.25
+        self.last = 0.0
+
+    def __call__(self, done: int, total: int):
+        if not self.enabled:
+            return
+        frac = done / max(total, 1)
+        now = time.perf_counter()
+        if self.tty and (now - self.last > 0.1 or done == total):
+            self.last = now
+            print(f"\r{self.label}: step {done}/{total} ({100 * frac:3.0f} %), {now - self.t0:.1f} s",
+                  end="\n" if done == total else "", file=sys.stderr, flush=True)
+        elif not self.tty and (frac >= self.next_quarter or done == total):
+            while self.next_quarter <= frac:
+                self.next_quarter += 0.25
+            print(f"{self.label}: step {done}/{total} ({100 * frac:.0f} %), {now - self.t0:.1f} s",
+                  file=sys.stderr, flush=True)
+
+
+def prepare(scene):
+    """Packing, model, time step and step count; raises UserError for impossible runs."""
+    t0 = time.perf_counter()
+    packing = packing_mod.build(scene.packing, scene.material.diameter)
+    model = model_mod.build(scene, packing)
+    omega = model.omega_max()
+    dt_crit = 2 / omega
+    dt = scene.run.dt_safety * dt_crit
+    if scene.run.duration < dt:
+        raise UserError(f"{scene.path}: [run] duration: {scene.run.duration:g} s is shorter than one "
+                        f"time step ({dt:.3g} s = dt_safety x critical step {dt_crit:.3g} s)")
+    steps = int(math.ceil(scene.run.duration / dt))
+    return packing, model, dt, dt_crit, steps, time.perf_counter() - t0
+
+
+@dataclass
+class Simulation:
+    """A finished run in memory: what `run_scene` writes."""
+    scene: object
+    packing: object
+    model: object
+    result: object
+    summary: dict
+
+
+def simulate(scene, *, progress: bool = False, threads: int | None = None) -> Simulation:
+    """Build and run `scene` without writing anything."""
+    from .solver import Solver
+
+    packing, model, dt, dt_crit, steps, t_model = prepare(scene)
+    if threads is None and scene.run.arch == "cpu":
+        threads = 1 if model.n < ONE_THREAD_BELOW else None
+    energy_every = max(1, steps // scene.output.energy_samples)
+    fi = scene.output.frame_interval
+    frame_every = max(1, int(round(fi / dt))) if fi else 0
+    t0 = time.perf_counter()
+    solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
+                    arch=scene.run.arch, steps_per_launch=scene.run.steps_per_launch, threads=threads)
+    result = solver.run(energy_every=energy_every, frame_every=frame_every,
+                        progress=Progress(scene.name, progress))
+    summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
+    summary["wall_time"] = {"model": t_model, **result.wall,
+                            "simulation_total": time.perf_counter() - t0}
+    return Simulation(scene, packing, model, result, summary)
+
+
+def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progress: bool = True,
+              show: bool = False, threads: int | None = None) -> dict:
+    """Run `scene`, write its run folder `out`, return the summary (also in summary.json)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: --out must be a folder, and this is a file")
+    sim = simulate(scene, progress=progress, threads=threads)
+    summary = sim.summary
+    t0 = time.perf_counter()
+    _write(out, scene, sim.packing, sim.model, sim.result)
+    summary["wall_time"]["write"] = time.perf_counter() - t0
+    save_json(out / "summary.json", summary)
+
+    if fit and scene.fit is not None:
+        t0 = time.perf_counter()
+        from .fitting import fit_run
+        fit_run(out, config=scene.fit)
+        summary["wall_time"]["fit"] = time.perf_counter() - t0
+    if render and importlib.util.find_spec("taichigran.render") is not None:
+        t0 = time.perf_counter()
+        from .render import render_run
+        render_run(out, progress=progress)
+        summary["wall_time"]["render"] = time.perf_counter() - t0
+    save_json(out / "summary.json", summary)
+    return summary
+
+
+def _finite(x):
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
+    import taichi as ti
+
+    mat, src = scene.material, scene.source
+    m0 = float(np.median(model.mass))
+    vp, vs = theory.eq10_speeds(mat.diameter, mat.normal_stiffness, m0)
+    theta = math.atan2(src.direction[1], src.direction[0])
+    gp = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P")
+    gs = theory.group_velocity(src.frequency, theta + math.pi / 2, mat.normal_stiffness, m0,
+                               mat.diameter, "S")
+    rec_xy = packing.xy[model.receiver_ids]
+    src_xy = packing.xy[model.source_id]
+    measured = arrivals.measure(result.t, result.traces, rec_xy, src_xy, src.direction, src.delay,
+                                src.frequency, v_max=vp,
+                                box=packing.box if scene.boundary.kind == "rigid" else None)
+    e = result.energy
+    budget = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
+    work = float(np.max(np.abs(e["source_work"]))) if len(e["source_work"]) else 0.0
+    return {
+        "units": "SI: m, s, kg, N, J (per thickness as modelled), Hz",
+        "scene": scene.to_dict(),
+        "scene_file": scene.path,
+        "versions": {"taichigran": __version__, "taichi": ".".join(map(str, ti.__version__)),
+                     "numpy": np.__version__, "python": platform.python_version()},
+        "arch": solver.arch, "precision": scene.run.precision, "threads": result.threads,
+        "grains": model.n, "contacts": model.n_contacts,
+        "mean_coordination": float(2 * model.n_contacts / model.n),
+        "grain_mass": m0,
+        "box": list(packing.box),
+        "boundary_grains": int(np.count_nonzero(model.boundary)),
+        "boundary_model": {
+            "rigid": "walls as contacts: a linear spring Kn between each grain touching the box edge "
+                     "and the immovable wall, along the wall normal (no friction)",
+            "absorbing": f"dashpots on the outermost grain of each row and column: normal "
+                         f"c = {model.dashpot_coefficient:.4g} kg/s"
+                         + (" (Eq. 11 as printed)" if scene.boundary.dashpot == "eq11" else
+                            " = sqrt(Kn m) with the disk mass; tangential c / sqrt(3)"),
+            "free": "no wall, no dashpot",
+        }[scene.boundary.kind],
+        "source_grain": int(model.source_id), "source_xy": src_xy.tolist(),
+        "receiver_grains": model.receiver_ids.tolist(),
+        "dt": dt, "dt_critical": dt_crit,
+        "dt_critical_lattice_theory": theory.critical_dt(mat.normal_stiffness, m0),
+        "dt_safety": scene.run.dt_safety, "steps": steps, "duration_simulated": steps * dt,
+        "theory": {
+            "vp_eq10": vp, "vs_eq10": vs,
+            "vp_group_source_frequency": _finite(gp["group"]),
+            "vs_group_source_frequency": _finite(gs["group"]),
+            "vp_phase_source_frequency": _finite(gp["phase"]),
+            "vs_phase_source_frequency": _finite(gs["phase"]),
+            "direction_deg": math.degrees(theta),
+            "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi),
+        },
+        "measured": measured,
+        "energy": {
+            "source_work": float(e["source_work"][-1]), "kinetic": float(e["kinetic"][-1]),
+            "potential": float(e["potential"][-1]), "absorbed": float(e["absorbed"][-1]),
+            "balance_error_relative": float(np.max(np.abs(budget)) / work) if work > 0 else 0.0,
+        },
+        "contacts_opened": {"contact_steps": result.opened_contact_steps,
+                            "note": "contact law only: steps x contacts stretched past their overlap"},
+        "max_displacement_over_diameter": result.max_displacement / mat.diameter,
+        "model_choices": {
+            "contact_law": mat.contact_law,
+            "rotation": model.rotation,
+            "damping_in_pass": model.damped,
+            "wall_springs": model.walls,
+            "linearised_geometry": True,
+            "linearised_geometry_ok": result.max_displacement / mat.diameter < 1e-3,
+            "neighbour_search_in_loop": False,
+            "steps_per_launch": scene.run.steps_per_launch,
+        },
+    }
+
+
+def _write(out: Path, scene, packing, model, result):
+    groups = np.concatenate([[g] * len(grp.positions) for g, grp in enumerate(scene.receivers)]
+                            ).astype(np.int64) if scene.receivers else np.zeros(0, np.int64)
+    asked = np.array([p for grp in scene.receivers for p in grp.positions]).reshape(-1, 2)
+    src_xy = packing.xy[model.source_id]
+    rec_xy = packing.xy[model.receiver_ids].reshape(-1, 2)
+    save_npz(out / "traces.npz", t=result.t, velocity=result.traces, receiver_xy=asked,
+             receiver_grain_xy=rec_xy, receiver_ids=model.receiver_ids, receiver_group=groups,
+             receiver_distance=np.linalg.norm(rec_xy - src_xy, axis=1), source_xy=src_xy,
+             source_id=model.source_id, frequency=scene.source.frequency)
+    save_npz(out / "energy.npz", **result.energy)
+    if result.frames is not None:
+        save_npz(out / "frames.npz", **result.frames, xy=packing.xy, radius=packing.radius,
+                 boundary=model.boundary, source_id=model.source_id,
+                 receiver_ids=model.receiver_ids, box=np.array(packing.box))
+
+
+def format_summary(s: dict, out: Path) -> str:
+    th, me, e, w = s["theory"], s["measured"], s["energy"], s["wall_time"]
+
+    def speed(x):
+        return "-" if x is None else f"{x:.0f} m/s"
+
+    lines = [
+        f"{s['scene']['name']}: {s['grains']} grains, {s['contacts']} contacts, "
+        f"{s['scene']['boundary']['kind']} boundary, {s['arch']} {s['precision']}",
+        f"  dt {s['dt']:.4g} s ({s['dt_safety']:g} x critical {s['dt_critical']:.4g} s), "
+        f"{s['steps']} steps, {s['duration_simulated'] * 1e6:.1f} us simulated",
+        f"  vP: Eq. 10 {speed(th['vp_eq10'])}, lattice group velocity at "
+        f"{s['scene']['source']['frequency'] / 1e3:g} kHz {speed(th['vp_group_source_frequency'])}, "
+        f"measured {speed(me.get('vp'))}",
+        f"  vS: Eq. 10 {speed(th['vs_eq10'])}, lattice group {speed(th['vs_group_source_frequency'])}, "
+        f"measured {speed(me.get('vs'))}",
+        f"  energy: source work {e['source_work']:.4g} J = kinetic {e['kinetic']:.4g} + potential "
+        f"{e['potential']:.4g} + absorbed {e['absorbed']:.4g} (balance error "
+        f"{e['balance_error_relative']:.1e})",
+        "  wall time: " + ", ".join(f"{k} {v:.2f} s" for k, v in w.items()),
+        f"  wrote {out}/",
+    ]
+    if s["contacts_opened"]["contact_steps"]:
+        lines.insert(-1, f"  contacts opened during the run: {s['contacts_opened']['contact_steps']} "
+                         "contact-steps")
+    if not s["model_choices"]["linearised_geometry_ok"]:
+        lines.insert(-1, f"  warning: displacements reached {s['max_displacement_over_diameter']:.1e} D;"
+                         " the linearised contact geometry is no longer accurate")
+    return "\n".join(lines)
