@@ -50,6 +50,23 @@ def reflected_arrival(t, va, t_b, vb, threshold=0.05):
     return float(t[hit[0]]) if len(hit) else None
 
 
+def divergence_time(fa, fb, level=0.5):
+    """First frame time (s) of run a at which the wavefields of two runs on the same grains differ by
+    ``level`` (relative L2 norm of the velocity difference): the reflection is then plain to see.
+    None when the grains differ or the fields never part that far."""
+    if fa["xy"].shape != fb["xy"].shape or not np.allclose(fa["xy"], fb["xy"]):
+        return None
+    for k, tk in enumerate(fa["t"]):
+        kb = int(np.argmin(np.abs(fb["t"] - tk)))
+        if abs(fb["t"][kb] - tk) > 1e-3 * max(abs(tk), 1e-30) + 1e-15:
+            continue
+        va, vb = fa["velocity"][k].astype(float), fb["velocity"][kb].astype(float)
+        na = np.linalg.norm(va)
+        if na > 0 and np.linalg.norm(va - vb) > level * na:
+            return float(tk)
+    return None
+
+
 def _panel(ax, frames, k, scale, size):
     from matplotlib.collections import EllipseCollection
 
@@ -79,17 +96,19 @@ def _panel(ax, frames, k, scale, size):
     ax.set_aspect("equal")
 
 
-def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800) -> list[Path]:
+def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="linear") -> list[Path]:
     """Fig. 4(a)/(b) and 4(c) for runs ``run_a`` (e.g. rigid) and ``run_b`` (e.g. absorbing).
 
-    time: snapshot time in s (default: the reflected arrival at Receiver 1, else mid-record).
+    time: snapshot time in s; default: the first frame at which the two wavefields differ by half
+    their norm (same grains), else the reflected arrival at Receiver 1, else mid-record.
+    scale: colour scale of |v| ("linear", 0 .. 99.5th percentile of both runs, or "log").
     out_dir: default ``<run_a>/../compare_<a>_<b>``. Returns the two PNG paths.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
+    from matplotlib.colors import LogNorm, Normalize
 
     from .io import save_figure
     from .raster import ColourScale
@@ -112,18 +131,22 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800) -> list[Pat
     va, vb = ta["velocity"][ia, :, 0], tb["velocity"][ib, :, 0]
     t_refl = reflected_arrival(ta["t"], va, tb["t"], vb)
 
-    t_snap = time if time is not None else (t_refl if t_refl is not None else
-                                            0.5 * (fa["t"][0] + fa["t"][-1]))
+    t_snap = time
+    if t_snap is None:
+        t_snap = divergence_time(fa, fb)
+    if t_snap is None:
+        t_snap = t_refl if t_refl is not None else 0.5 * (fa["t"][0] + fa["t"][-1])
     ka = int(np.argmin(np.abs(fa["t"] - t_snap)))
     kb = int(np.argmin(np.abs(fb["t"] - fa["t"][ka])))
     scale = ColourScale.for_field("vmag", np.concatenate([scale_samples(fa, "vmag"),
-                                                          scale_samples(fb, "vmag")]))
+                                                          scale_samples(fb, "vmag")]), scale=scale)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), constrained_layout=True)
     for ax, fr, k, letter, name in zip(axes, (fa, fb), (ka, kb), "ab", names):
         _panel(ax, fr, k, scale, size)
         ax.set_title(f"({letter}) {name} boundary, t = {fr['t'][k] * 1e6:.2f} µs")
     axes[0].legend(loc="upper right", fontsize=8, framealpha=0.8)
-    sm = plt.cm.ScalarMappable(norm=LogNorm(scale.vmin, scale.vmax), cmap=scale.cmap)
+    norm = LogNorm(scale.vmin, scale.vmax) if scale.kind == "log" else Normalize(0.0, scale.vmax)
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=scale.cmap)
     fig.colorbar(sm, ax=axes, shrink=0.85, label="|v| (m/s)")
     written = [save_figure(fig, out_dir / "fig4ab_wavefield.png", dpi=150)]
     plt.close(fig)
@@ -132,15 +155,19 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800) -> list[Pat
     us = 1e6
     ax.plot(ta["t"] * us, va, color="k", lw=1.0, label=f"(a) {names[0]}")
     ax.plot(tb["t"] * us, vb, color="tab:red", lw=1.0, ls="--", label=f"(b) {names[1]}")
+    peak = max(np.nanmax(np.abs(va)), np.nanmax(np.abs(vb)))
     if t_refl is not None:
         ax.axvline(t_refl * us, color="0.5", lw=0.8, ls=":")
-        peak = np.nanmax(np.abs(va))
-        ax.annotate("reflected arrival", xy=(t_refl * us, 0.0), xytext=(t_refl * us, 0.8 * peak),
-                    ha="center", arrowprops=dict(arrowstyle="->", color="0.3"), fontsize=9)
+        ax.annotate(f"reflected arrival, {t_refl * us:.1f} µs", xy=(t_refl * us, 1.02 * peak),
+                    xytext=(t_refl * us + 0.04 * (ta["t"][-1] - ta["t"][0]) * us, 1.22 * peak),
+                    ha="left", va="center", arrowprops=dict(arrowstyle="->", color="0.3"),
+                    fontsize=9)
+    ax.set_ylim(-1.35 * peak, 1.35 * peak)
+    ax.set_xlim(max(ta["t"][0], tb["t"][0]) * us, min(ta["t"][-1], tb["t"][-1]) * us)
     ax.set_xlabel("t (µs)")
     ax.set_ylabel("Receiver 1 velocity $v_x$ (m/s)")
     ax.set_title("Receiver 1 velocity")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower right")
     written.append(save_figure(fig, out_dir / "fig4c_receiver1.png", dpi=150))
     plt.close(fig)
     return written
