@@ -253,3 +253,44 @@ def test_cli_verbs(tmp_path, capsys):
     out = capsys.readouterr().out.split()
     assert sorted(out) == sorted(str(run / n) for n in
                                  ("snapshot_vmag_0us.png", "snapshot_vmag_12us.png", "movie_vmag.png"))
+
+
+LIVE_SCRIPT = """
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_render import lattice
+from taichigran.live import LiveView
+xy, r, box = lattice()
+view = LiveView.open(box, xy, r, size=200)
+vel = np.zeros((len(xy), 2), np.float32)
+vel[:, 0] = np.linspace(0.0, 1e-3, len(xy))
+grabbed, show = [], view.gui.show
+def grab_and_show():  # ti.GUI clears its canvas in show(): grab the image just before
+    grabbed.append(view.gui.get_image()[..., :3].copy())
+    show()
+view.gui.show = grab_and_show
+view.update(1e-6, vel, vel)
+shown = grabbed[-1]                                 # [W, H, 3] in 0..1, y up
+frame = view._palette[view._composer.compose(
+    view.raster.index_image(view._composer.scale.index(np.hypot(vel[:, 0], vel[:, 1]))), 1e-6)]
+assert shown.shape[:2] == frame.shape[1::-1], (shown.shape, frame.shape)
+assert np.abs(shown * 255 - frame[::-1].transpose(1, 0, 2)).max() <= 1.0
+view.close()
+print("live ok")
+"""
+
+
+def test_live_view_on_a_virtual_display(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if shutil.which("xvfb-run") is None:
+        pytest.skip("xvfb-run not installed (apt-get install xvfb): the windowed path is not tried")
+    script = tmp_path / "live.py"
+    script.write_text(LIVE_SCRIPT)
+    out = subprocess.run(["xvfb-run", "-a", sys.executable, str(script), str(Path(__file__).parent)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "live ok" in out.stdout, out.stderr[-2000:]
