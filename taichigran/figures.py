@@ -126,6 +126,12 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="line
         run_a.resolve().parent / f"compare_{run_a.resolve().name}_{run_b.resolve().name}"
     names = [boundary_kind(run_a) or run_a.name, boundary_kind(run_b) or run_b.name]
 
+    if fa["xy"].shape != fb["xy"].shape or not np.allclose(fa["xy"], fb["xy"]):
+        import sys
+
+        print(f"compare: {run_a} and {run_b} hold different grains ({len(fa['xy'])} and "
+              f"{len(fb['xy'])}); the reflected arrival is meaningful for one medium with two "
+              "boundaries", file=sys.stderr)
     ia = receiver_one(ta["receiver_grain_xy"], ta["source_xy"])
     ib = receiver_one(tb["receiver_grain_xy"], tb["source_xy"])
     va, vb = ta["velocity"][ia, :, 0], tb["velocity"][ib, :, 0]

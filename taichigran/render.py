@@ -209,14 +209,16 @@ class MovieWriter:
 
 
 def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_times=None,
-               vtk=False, progress=True, scale=None, vmax=None, cmap=None, movie=True) -> list[Path]:
+               vtk=False, progress=True, scale=None, vmax=None, cmap=None, movie=True,
+               every=1) -> list[Path]:
     """Snapshots and a movie of the frames in ``run_dir`` (see the module docstring).
 
-    snapshot_times: times in s (the nearest frame is drawn); default: 1/4, 1/2, 3/4 and the end of
+    snapshot_times: times in s (the nearest frame is drawn); default: 1/10, 1/4, 1/2 and the end of
     the record. fmt: "gif", "mp4" (needs imageio-ffmpeg; otherwise a one-line note and a GIF) or
     "png" (animated PNG). size: the longer side of the wavefield image in px (the colour bar is added
     at the right). scale: "log", "linear" or "symmetric" (default by field); vmax: top of the scale;
-    cmap: a matplotlib colour map. Returns the paths written.
+    cmap: a matplotlib colour map. every: the movie takes every ``every``-th frame (smaller files).
+    movie=False: snapshots only. Returns the paths written.
     """
     from .raster import ColourScale, FrameComposer, Raster, field_values, frame_extent
 
@@ -225,11 +227,13 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
         raise UserError(f"movie format {fmt!r} is not known; choose one of {', '.join(FORMATS)}")
     if not fps > 0:
         raise UserError(f"frame rate {fps} must be > 0")
+    if int(every) != every or every < 1:
+        raise UserError(f"--every {every}: give a whole number of frames >= 1")
     frames = load_frames(run_dir)
     t = frames["t"]
     nf = len(t)
     if snapshot_times is None:
-        snapshot_times = [t[0] + q * (t[-1] - t[0]) for q in (0.25, 0.5, 0.75, 1.0)]
+        snapshot_times = [t[0] + q * (t[-1] - t[0]) for q in (0.1, 0.25, 0.5, 1.0)]
     snaps = _frame_indices(t, snapshot_times, run_dir / "frames.npz")
     sc = ColourScale.for_field(field, scale_samples(frames, field), scale=scale, vmax=vmax,
                                cmap=cmap)
@@ -245,7 +249,8 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
                   file=sys.stderr)
             fmt = "gif"
         writer = MovieWriter(run_dir / f"movie_{field}.{fmt}", palette, fps)
-    ks = range(nf) if movie else snaps
+    movie_ks = set(range(0, nf, int(every)))
+    ks = sorted(movie_ks | set(snaps)) if movie else snaps
     t0 = time.perf_counter()
     live = progress and sys.stderr.isatty()  # a counter on a terminal, one summary line in a log
     shown = 0.0
@@ -259,7 +264,7 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
             if k in snaps:
                 written.append(save_png(run_dir / f"snapshot_{field}_{time_label(t[k])}us.png",
                                         frame, palette))
-            if writer is not None:
+            if writer is not None and k in movie_ks:
                 writer.put(frame)
             if live and (time.perf_counter() - shown > 0.2 or n_done == len(ks)):
                 shown = time.perf_counter()
@@ -310,7 +315,8 @@ def _render_cli(args):
     paths = render_run(args.run_dir, field=args.field, fmt=args.format, fps=args.fps,
                        size=args.size, vtk=args.vtk, progress=not args.quiet, scale=args.scale,
                        vmax=args.vmax, cmap=args.cmap,
-                       snapshot_times=_times(args.times) if args.times else None)
+                       snapshot_times=_times(args.times) if args.times else None,
+                       every=args.every)
     for p in paths:
         if p.suffix != ".vtu":
             print(p)
@@ -337,8 +343,9 @@ def add_cli(subparsers):
     p.add_argument("--fps", type=float, default=20, help="movie frames per second (default 20)")
     p.add_argument("--size", type=int, default=512,
                    help="longer side of the wavefield image in px (default 512)")
-    p.add_argument("--times", help="snapshot times in s, comma-separated (default: 1/4, 1/2, 3/4, "
-                   "end of the record)")
+    p.add_argument("--times", help="snapshot times in s, comma-separated (default: 1/10, 1/4, 1/2 "
+                   "and the end of the record)")
+    p.add_argument("--every", type=int, default=1, help="movie of every N-th frame (default 1)")
     p.add_argument("--scale", choices=("log", "linear", "symmetric"),
                    help="colour scale (default: log for magnitudes, symmetric for components)")
     p.add_argument("--vmax", type=float, help="top of the colour scale (default: 99.5th percentile)")

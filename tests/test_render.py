@@ -135,6 +135,8 @@ def test_movie_has_all_frames(tmp_path, fmt):
     else:
         frames = iio.imread(movie, index=None)
         assert frames.shape[0] == 7
+        render_run(run, fmt=fmt, size=64, progress=False, fps=10, every=3)
+        assert iio.imread(movie, index=None).shape[0] == 3  # frames 0, 3, 6
     assert not list(run.glob(".*"))  # no temporary files left behind
 
 
@@ -160,8 +162,8 @@ def test_default_snapshots_and_field_options(tmp_path):
     run, _ = make_run(tmp_path / "r", nf=5)
     paths = render_run(run, field="vx", size=64, progress=False, movie=False)
     names = sorted(p.name for p in paths)
-    assert names == ["snapshot_vx_12us.png", "snapshot_vx_3us.png", "snapshot_vx_6us.png",
-                     "snapshot_vx_9us.png"]
+    assert names == ["snapshot_vx_0us.png", "snapshot_vx_12us.png", "snapshot_vx_3us.png",
+                     "snapshot_vx_6us.png"]  # nearest frames to 1/10, 1/4, 1/2, 1 of the record
     with pytest.raises(UserError, match="outside the frames"):
         render_run(run, size=64, progress=False, snapshot_times=[1.0])
     with pytest.raises(UserError, match="field"):
