@@ -54,6 +54,19 @@ def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_max: float | N
     return float(t[k])
 
 
+def lag(t: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Delay (s) of trace b behind trace a (1-D, same sampling), from the peak of their
+    cross-correlation refined by a parabola."""
+    n = len(t)
+    c = np.fft.irfft(np.conj(np.fft.rfft(a, 2 * n)) * np.fft.rfft(b, 2 * n), 2 * n)[:n]
+    k = int(np.argmax(c))
+    if 0 < k < n - 1:
+        y0, y1, y2 = c[k - 1], c[k], c[k + 1]
+        den = y0 - 2 * y1 + y2
+        k = k + (0.5 * (y0 - y2) / den if den != 0 else 0.0)
+    return float(k * (t[1] - t[0]))
+
+
 def first_reflection_distance(source, receiver, box) -> float:
     """Shortest path (m) from the source to the receiver via one wall of the box (x0, y0, x1, y1)."""
     x0, y0, x1, y1 = box
@@ -93,6 +106,19 @@ def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, *,
         if np.ptp(d) > 0.1 * d.max():          # two or more distances: the slope needs no delay
             slope = np.polyfit(d, picks, 1)[0]
             out[f"{wave}_slope"] = float(1 / slope) if slope > 0 else None
+        # receivers on one ray from the source: the lag of the far trace behind the near one,
+        # along the ray (P) or across it (S), measures the speed without any pick (phase-like)
+        pairs = []
+        for a in idx:
+            for b in idx:
+                ua, ub = rel[a] / dist[a], rel[b] / dist[b]
+                if dist[b] > 1.5 * dist[a] and ua @ ub > math.cos(math.radians(3)):
+                    comp = ua if wave == "vp" else np.array([-ua[1], ua[0]])
+                    tau = lag(t, velocity[a] @ comp, velocity[b] @ comp)
+                    if tau > 0:
+                        pairs.append((dist[b] - dist[a]) / tau)
+        if pairs:
+            out[f"{wave}_xcorr"] = float(np.mean(pairs))
         out["picks"] += [{"receiver": int(i), "wave": wave[1].upper(), "distance": float(di),
                           "t_arrival": float(ti), "speed": float(vi)}
                          for i, di, ti, vi in zip(idx, d, picks, speeds)]

@@ -102,7 +102,7 @@ class Model:
         if a.shape[0] <= 400:
             return math.sqrt(max(np.linalg.eigvalsh(a.toarray())[-1], 0.0))
         try:
-            lam = spla.eigsh(a, k=1, which="LA", tol=1e-8, return_eigenvectors=False,
+            lam = spla.eigsh(a, k=1, which="LA", tol=1e-3, return_eigenvectors=False,
                              v0=np.random.default_rng(0).standard_normal(a.shape[0]))[0]
         except spla.ArpackNoConvergence:   # Gershgorin's bound: safe, slightly pessimistic
             lam = float(np.max(abs(a).sum(axis=1)))

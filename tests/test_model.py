@@ -1,0 +1,74 @@
+"""Packing, model and the optional physics a scene can switch on (rotation, compression-only contacts)."""
+import math
+
+import numpy as np
+import pytest
+
+from taichigran import model as model_mod, packing as packing_mod
+from taichigran.run import simulate
+
+from conftest import make_scene
+
+D = 0.70e-3
+
+
+def test_hexagonal_packing_geometry():
+    p = packing_mod.hexagonal(30e-3, 10.8e-3, D)
+    assert p.n == 42 * 17                                  # 42 grains a row, 17 rows (Fig. 6 box)
+    coord = p.coordination()
+    assert coord.max() == 6 and np.mean(coord == 6) > 0.8
+    d = np.linalg.norm(p.xy[p.contacts[:, 1]] - p.xy[p.contacts[:, 0]], axis=1)
+    assert np.allclose(d, D) and np.all(p.overlap < 1e-15)
+    x0, y0, x1, y1 = p.box
+    assert (x0, y0) == (0, 0) and x1 <= 30e-3 and y1 <= 10.8e-3
+
+
+def test_vacancies_remove_the_asked_fraction_reproducibly():
+    full = packing_mod.hexagonal(30e-3, 30e-3, D)
+    a = packing_mod.hexagonal(30e-3, 30e-3, D, vacancy_fraction=0.15, seed=3)
+    b = packing_mod.hexagonal(30e-3, 30e-3, D, vacancy_fraction=0.15, seed=3)
+    assert np.array_equal(a.xy, b.xy)
+    assert 1 - a.n / full.n == pytest.approx(0.15, abs=0.03)
+
+
+def test_ring_receivers_start_on_plus_x_and_go_clockwise():
+    s = make_scene(packing={"width": 20e-3, "height": 20e-3}, source={"position": [10e-3, 10e-3]},
+                   receivers=[{"ring": {"radius": 7e-3, "count": 8}}])
+    xy = np.array(s.receivers[0].positions) - [10e-3, 10e-3]
+    angles = np.degrees(np.arctan2(xy[:, 1], xy[:, 0]))
+    assert np.allclose(angles, [0, -45, -90, -135, 180, 135, 90, 45])
+
+
+def test_boundary_models():
+    rigid = model_mod.build(make_scene(), packing_mod.build(make_scene().packing, D))
+    assert rigid.walls and not rigid.damped
+    s = make_scene(boundary={"kind": "absorbing"})
+    absorbing = model_mod.build(s, packing_mod.build(s.packing, D))
+    assert absorbing.damped and not absorbing.walls
+    m = absorbing.mass[0]
+    assert absorbing.dashpot_coefficient == pytest.approx(math.sqrt(3e9 * m))   # 1749 kg/s
+    s = make_scene(boundary={"kind": "absorbing", "dashpot": "eq11"})
+    eq11 = model_mod.build(s, packing_mod.build(s.packing, D))
+    assert eq11.dashpot_coefficient == pytest.approx(37.79, rel=1e-3)           # sqrt(Kn m_sphere)
+
+
+def test_rotation_only_with_shear_stiffness_and_its_budget_closes():
+    plain = simulate(make_scene())
+    assert not plain.summary["model_choices"]["rotation"]
+    sim = simulate(make_scene(material={"shear_stiffness": 1.0e9}))
+    assert sim.summary["model_choices"]["rotation"]
+    e = sim.result.energy
+    err = e["kinetic"] + e["potential"] - e["source_work"]
+    assert np.max(np.abs(err)) / e["source_work"].max() < 1e-9
+    # tangential springs stiffen the lattice: the critical step is shorter
+    assert sim.summary["dt_critical"] < plain.summary["dt_critical"]
+
+
+def test_contact_law_opens_contacts_only_when_the_wave_beats_the_preload():
+    bonded = simulate(make_scene())
+    tight = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-6}))
+    assert tight.summary["contacts_opened"]["contact_steps"] == 0
+    assert np.allclose(tight.result.traces, bonded.result.traces, rtol=0, atol=1e-12)
+    loose = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-12}))
+    assert loose.summary["contacts_opened"]["contact_steps"] > 0
+    assert not np.allclose(loose.result.traces, bonded.result.traces, rtol=0, atol=1e-9)

@@ -1,0 +1,122 @@
+"""Physics against theory: wave speeds (Eq. 10, lattice dispersion), the exact energy budget,
+the boundary dashpot's absorption, stability of the time step, f32 against f64."""
+import math
+
+import numpy as np
+import pytest
+
+from taichigran import theory
+from taichigran.errors import SimulationError
+from taichigran.run import simulate
+
+from conftest import make_scene
+
+D = 0.70e-3
+ROW = math.sqrt(3) / 2 * D
+
+
+def balance(sim):
+    e = sim.result.energy
+    err = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
+    return np.max(np.abs(err)) / np.max(e["source_work"])
+
+
+def test_long_wavelength_p_speed_is_eq10():
+    """100 kHz (wavelength 18 grains): P speed from the lag between receivers 15 and 30 mm from the
+    source, within 2 % of Eq. 10 (and within 0.5 % of the lattice's phase velocity there)."""
+    sim = simulate(make_scene(packing={"width": 80e-3, "height": 40e-3}, boundary={"kind": "absorbing"},
+                              source={"frequency": 100e3, "position": [10e-3, 20e-3]},
+                              receivers=[{"position": [25e-3, 20e-3]}, {"position": [40e-3, 20e-3]}],
+                              run={"duration": 60e-6}))
+    vp = sim.summary["measured"]["vp_xcorr"]
+    eq10 = sim.summary["theory"]["vp_eq10"]
+    m = sim.summary["grain_mass"]
+    phase = theory.group_velocity(100e3, 0.0, 3e9, m, D, "P")["phase"]
+    assert abs(vp / eq10 - 1) < 0.02
+    assert abs(vp / phase - 1) < 0.005
+
+
+def test_400khz_arrival_follows_dispersion_not_eq10():
+    """At 0.6 f_max the lattice's group velocity is 25 % below Eq. 10; the arrivals say so."""
+    sim = simulate(make_scene(packing={"width": 30e-3, "height": 30e-3}, boundary={"kind": "absorbing"},
+                              source={"position": [15e-3, 15e-3]},
+                              receivers=[{"ring": {"radius": 7e-3, "count": 8}}],
+                              run={"duration": 30e-6}))
+    s = sim.summary
+    vp, group, eq10 = s["measured"]["vp"], s["theory"]["vp_group_source_frequency"], s["theory"]["vp_eq10"]
+    assert abs(vp / group - 1) < 0.05
+    assert abs(vp / eq10 - 1) > 0.15
+
+
+@pytest.mark.parametrize("precision, bound", [("f64", 1e-9), ("f32", 1e-5)])
+def test_rigid_energy_budget_closes(precision, bound):
+    """Undamped, rigid walls: source work = kinetic + potential, at every sample."""
+    sim = simulate(make_scene(run={"precision": precision, "duration": 40e-6}))
+    e = sim.result.energy
+    assert e["source_work"][-1] > 0 and np.all(e["absorbed"] == 0)
+    assert balance(sim) < bound
+
+
+def test_absorbing_energy_budget_closes():
+    sim = simulate(make_scene(boundary={"kind": "absorbing"}, run={"duration": 60e-6}))
+    e = sim.result.energy
+    assert e["absorbed"][-1] > 0.5 * e["source_work"][-1]      # most energy has left by then
+    assert np.all(np.diff(e["absorbed"]) >= 0)
+    assert balance(sim) < 1e-9
+
+
+def test_f32_traces_agree_with_f64():
+    """Displacements from the rest position keep 1e-10 m waves in f32."""
+    runs = [simulate(make_scene(run={"precision": p})) for p in ("f64", "f32")]
+    a, b = (r.result.traces for r in runs)
+    assert np.max(np.abs(runs[0].result.max_displacement)) < 1e-9   # the wave really is tiny
+    assert np.linalg.norm(a - b) / np.linalg.norm(a) < 1e-4
+
+
+def test_time_step_above_critical_blows_up_with_clear_error():
+    simulate(make_scene(run={"dt_safety": 0.98}))                      # just below: stable
+    with pytest.raises(SimulationError, match="unstable: lower \\[run\\] dt_safety"):
+        simulate(make_scene(run={"dt_safety": 1.05}))
+
+
+def test_critical_step_of_lattice_matches_theory():
+    """Lanczos estimate of omega_max against sqrt(6 Kn / m) (free lattice, Fig. 2)."""
+    from taichigran import model as model_mod, packing as packing_mod
+    scene = make_scene(packing={"width": 20e-3, "height": 20e-3}, boundary={"kind": "free"})
+    p = packing_mod.build(scene.packing, D)
+    m = model_mod.build(scene, p)
+    assert m.omega_max() == pytest.approx(theory.omega_max(3e9, m.mass[0]), rel=0.01)
+
+
+def _receiver1(kind, width, height, shift=(0.0, 0.0), dashpot="matched"):
+    sx, sy = 10 * D + shift[0], 8 * 2 * ROW + shift[1]
+    sim = simulate(make_scene(packing={"width": width, "height": height},
+                              boundary={"kind": kind, "dashpot": dashpot},
+                              source={"position": [sx, sy]},
+                              receivers=[{"position": [sx + 10 * D, sy]}],
+                              run={"duration": 32e-6}))
+    return sim.result.t, sim.result.traces[0]
+
+
+def test_matched_dashpot_absorbs_the_reflection():
+    """Receiver 1 (10 grains from the source, 5 from the wall): the reflected wave is the trace
+    minus that of a domain 14 mm larger on every side (same lattice), where nothing has come back
+    yet. Energy absorbed = 1 - E_reflected(absorbing) / E_reflected(rigid). A crude prototype
+    reached about 73 %; the 1D theory (PHYSICS.md) says the 400 kHz band is hard for a dashpot."""
+    w, h = 30 * D, 32 * ROW + D
+    grow = (20 * D, 24 * ROW)
+    t, ref = _receiver1("rigid", w + 2 * grow[0], h + 2 * grow[1], shift=grow)
+    refl = {name: _receiver1(kind, w, h, dashpot=dashpot)[1] - ref for name, kind, dashpot in
+            (("rigid", "rigid", "matched"), ("absorbing", "absorbing", "matched"),
+             ("eq11", "absorbing", "eq11"))}
+
+    def energy(x):
+        return np.sum(x ** 2)
+
+    absorbed = 1 - energy(refl["absorbing"]) / energy(refl["rigid"])
+    absorbed_eq11 = 1 - energy(refl["eq11"]) / energy(refl["rigid"])
+    print(f"matched dashpot absorbs {absorbed:.3f} of the reflected energy, Eq. 11 as printed "
+          f"{absorbed_eq11:.3f}")
+    assert energy(refl["rigid"]) > 0.1 * energy(ref)       # the reflection is really there
+    assert absorbed > 0.65                                 # measured 0.70
+    assert absorbed_eq11 < 0.25                            # measured 0.14
