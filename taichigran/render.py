@@ -229,6 +229,10 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
         raise UserError(f"frame rate {fps} must be > 0")
     if int(every) != every or every < 1:
         raise UserError(f"--every {every}: give a whole number of frames >= 1")
+    if vtk:
+        from .vtk import _meshio
+
+        _meshio()  # fail before drawing anything: one line on how to install it
     frames = load_frames(run_dir)
     t = frames["t"]
     nf = len(t)
@@ -276,8 +280,9 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
         if writer is not None:
             writer.abort()
     if progress:
-        print(f"{chr(13) if live else ''}render: {len(ks)} frames of {raster.n} grains at {raster.shape[1]}x"
-              f"{raster.shape[0]} px, {1e3 * busy / max(len(ks), 1):.1f} ms/frame to colour, "
+        h, w = raster.shape
+        print(f"{chr(13) if live else ''}render: {len(ks)} frames of {raster.n} grains at {w}x{h} px, "
+              f"{1e3 * busy / max(len(ks), 1):.1f} ms/frame to colour, "
               f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)
     if vtk:
         from .vtk import write_vtk_series
@@ -310,8 +315,6 @@ def _times(text):
 
 
 def _render_cli(args):
-    from .raster import FIELDS  # noqa: F401  (cheap; keeps the choices in one place)
-
     paths = render_run(args.run_dir, field=args.field, fmt=args.format, fps=args.fps,
                        size=args.size, vtk=args.vtk, progress=not args.quiet, scale=args.scale,
                        vmax=args.vmax, cmap=args.cmap,

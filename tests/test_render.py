@@ -195,6 +195,21 @@ def test_broken_run_folders_are_user_errors(tmp_path):
         render_run(run, progress=False)
 
 
+def test_missing_optional_packages_say_so(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from taichigran import render
+
+    run, _ = make_run(tmp_path / "r", nf=3)
+    monkeypatch.setattr(render, "have_ffmpeg", lambda: False)
+    paths = render_run(run, fmt="mp4", size=48, progress=False, snapshot_times=[0.0])
+    assert run / "movie_vmag.gif" in paths and not (run / "movie_vmag.mp4").exists()
+    assert "imageio-ffmpeg" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "meshio", None)  # import meshio now fails
+    with pytest.raises(UserError, match="pip install meshio"):
+        render_run(run, vtk=True, progress=False)
+
+
 def test_live_view_without_display(monkeypatch, capsys):
     from taichigran.render import LiveView
 
