@@ -43,12 +43,17 @@ INK_RGB = (0, 0, 0)
 
 
 def _ensure_taichi(arch: str = "cpu"):
-    """Initialise Taichi on ``arch`` unless it already runs (then its arch is kept); return ``ti``."""
-    import taichi as ti
-    from taichi.lang import impl
+    """Initialise Taichi on ``arch`` unless it already runs (then its arch is kept); return ``ti``.
+    Taichi's banner lines go to stderr, so that stdout keeps only what a verb prints (file paths)."""
+    import contextlib
+    import sys
 
-    if impl.get_runtime().prog is None:
-        ti.init(arch=getattr(ti, arch), log_level=ti.WARN)
+    with contextlib.redirect_stdout(sys.stderr):
+        import taichi as ti
+        from taichi.lang import impl
+
+        if impl.get_runtime().prog is None:
+            ti.init(arch=getattr(ti, arch), log_level=ti.WARN)
     return ti
 
 
