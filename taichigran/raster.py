@@ -44,15 +44,16 @@ INK_RGB = (0, 0, 0)
 
 def _ensure_taichi(arch: str = "cpu"):
     """Initialise Taichi on ``arch`` unless it already runs (then its arch is kept); return ``ti``.
-    Taichi's banner lines go to stderr, so that stdout keeps only what a verb prints (file paths)."""
+    As ``solver.init_taichi`` does, the "[Taichi] Starting on arch" line is kept off stdout, which
+    holds only what a verb prints (file paths)."""
     import contextlib
-    import sys
+    import io
 
-    with contextlib.redirect_stdout(sys.stderr):
-        import taichi as ti
-        from taichi.lang import impl
+    import taichi as ti  # imported outside the redirect: Taichi checks sys.stdout on import
+    from taichi.lang import impl
 
-        if impl.get_runtime().prog is None:
+    if impl.get_runtime().prog is None:
+        with contextlib.redirect_stdout(io.StringIO()):
             ti.init(arch=getattr(ti, arch), log_level=ti.WARN)
     return ti
 
