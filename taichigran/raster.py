@@ -7,7 +7,7 @@ A frame is drawn in two steps:
    overlapping contacts resolve to the same grain on every run). Grains are drawn at their rest
    positions ``xy``: displacements (~1e-6 m) are far below a pixel (~1e-4 m).
 2. Per frame: each grain's value (``field_values``) is mapped by a ``ColourScale`` to an index into a
-   256-entry palette (``PALETTE_SIZE`` colour-map entries + background/text colours), then gathered
+   256-entry palette (``N_COLOURS`` colour-map entries + background/text colours), then gathered
    into the pixel image. Frames stay palette images (uint8 [H, W]) until written: GIF and PNG take them
    as they are, MP4 gets ``palette[frame]`` (uint8 [H, W, 3]).
 
@@ -282,7 +282,6 @@ class FrameComposer:
         sw = max(8 * fs, h // 5)
         sw += (sw + width) % 2  # even total width
         strip = Image.new("P", (sw, h), STRIP)
-        draw = ImageDraw.Draw(strip)
         top, bottom = int(3.6 * fs), h - fs
         bar_x0, bar_x1 = fs // 2, fs // 2 + max(6, fs)
         rows = np.arange(top, bottom)
