@@ -46,7 +46,7 @@ def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_max: float | N
     peaks = np.nonzero((env[1:-1] >= env[:-2]) & (env[1:-1] > env[2:]))[0] + 1
     peaks = peaks[env[peaks] >= 0.5 * env.max()]
     k = int(peaks[0]) if len(peaks) else int(np.argmax(env))
-    if 0 < k < len(t) - 1:
+    if 0 < k < len(env) - 1:
         y0, y1, y2 = env[k - 1], env[k], env[k + 1]
         den = y0 - 2 * y1 + y2
         shift = 0.5 * (y0 - y2) / den if den != 0 else 0.0

@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def _atomic(path: Path, write, mode: str = "wb") -> Path:
     path = Path(path)
@@ -17,6 +20,7 @@ def _atomic(path: Path, write, mode: str = "wb") -> Path:
     try:
         with os.fdopen(fd, mode) as fh:
             write(fh)
+        os.chmod(tmp, 0o666 & ~_UMASK)     # mkstemp makes 0600; a result file is for everyone
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -39,6 +39,17 @@ class Model:
     source_id: int
     receiver_ids: np.ndarray
     dashpot_coefficient: float          # kg/s, normal dashpot of an absorbing boundary grain (0 if none)
+    source_ids: np.ndarray = None       # [n_sources] grains driven by the source (one per realisation)
+    realisation: np.ndarray = None      # [N] which realisation each grain belongs to
+    grains_per_realisation: int = 0
+
+    def __post_init__(self):
+        if self.source_ids is None:
+            self.source_ids = np.array([self.source_id], np.int64)
+        if self.realisation is None:
+            self.realisation = np.zeros(self.n, np.int64)
+        if not self.grains_per_realisation:
+            self.grains_per_realisation = self.n
 
     @property
     def n(self) -> int:
@@ -107,6 +118,44 @@ class Model:
         except spla.ArpackNoConvergence:   # Gershgorin's bound: safe, slightly pessimistic
             lam = float(np.max(abs(a).sum(axis=1)))
         return math.sqrt(max(lam, 0.0))
+
+
+def merge(models: list) -> Model:
+    """Several realisations as one disjoint model, side by side along x (4 D apart), so that one
+    kernel launch advances all of them. Grain indices of realisation r follow those of r - 1."""
+    if len(models) == 1:
+        return models[0]
+    slots = max(m.neighbour.shape[1] for m in models)
+    offsets = np.cumsum([0] + [m.n for m in models[:-1]])
+    shift, xy = 0.0, []
+    for m in models:
+        x0, _, x1, _ = m.packing.box
+        xy.append(m.packing.xy + [shift, 0.0])
+        shift += (x1 - x0) + 4 * float(m.radius.max()) * 2
+
+    def pad(a, fill):
+        out = np.full((a.shape[0], slots) + a.shape[2:], fill, a.dtype)
+        out[:, : a.shape[1]] = a
+        return out
+
+    neighbour = np.concatenate([np.where(pad(m.neighbour, -1) >= 0, pad(m.neighbour, -1) + o, -1)
+                                for m, o in zip(models, offsets)]).astype(np.int32)
+    cat = lambda name: np.concatenate([getattr(m, name) for m in models])
+    first = models[0]
+    packing = Packing(xy=np.concatenate(xy), radius=cat("radius"),
+                      contacts=np.concatenate([m.packing.contacts + o for m, o in zip(models, offsets)]),
+                      overlap=np.concatenate([m.packing.overlap for m in models]), box=first.packing.box)
+    return Model(packing=packing, mass=cat("mass"), inertia=cat("inertia"), radius=cat("radius"),
+                 neighbour=neighbour, normal=np.concatenate([pad(m.normal, 0.0) for m in models]),
+                 overlap=np.concatenate([pad(m.overlap, 0.0) for m in models]),
+                 wall_k=cat("wall_k"), damping=cat("damping"), boundary=cat("boundary"),
+                 k_n=first.k_n, k_s=first.k_s, contact_law=first.contact_law,
+                 source_id=first.source_id,
+                 receiver_ids=np.concatenate([m.receiver_ids + o for m, o in zip(models, offsets)]),
+                 dashpot_coefficient=first.dashpot_coefficient,
+                 source_ids=np.array([m.source_id + o for m, o in zip(models, offsets)], np.int64),
+                 realisation=np.concatenate([np.full(m.n, r) for r, m in enumerate(models)]),
+                 grains_per_realisation=first.n)
 
 
 def build(scene, packing: Packing) -> Model:

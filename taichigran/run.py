@@ -7,6 +7,7 @@ against Eq. 10 and the lattice dispersion, then (when asked) fit the RTE and ren
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 import platform
@@ -98,11 +99,15 @@ class Progress:
 def prepare(scene):
     """Packing, model, time step and step count; raises UserError for impossible runs."""
     t0 = time.perf_counter()
-    packing = packing_mod.build(scene.packing, scene.material.diameter)
-    model = model_mod.build(scene, packing)
+    models = []
+    for r in range(scene.run.realisations):       # independent packings: seed, seed + 1, ...
+        p = dataclasses.replace(scene.packing, seed=scene.packing.seed + r)
+        models.append(model_mod.build(scene, packing_mod.build(p, scene.material.diameter)))
+    model = model_mod.merge(models)
+    packing = model.packing
     omega = model.omega_max()
     dt_crit = 2 / omega
-    dt = scene.run.dt_safety * dt_crit
+    dt = scene.run.time_step or scene.run.dt_safety * dt_crit
     if scene.run.duration < dt:
         raise UserError(f"{scene.path}: [run] duration: {scene.run.duration:g} s is shorter than one "
                         f"time step ({dt:.3g} s = dt_safety x critical step {dt_crit:.3g} s)")
@@ -182,9 +187,10 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     gp = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P")
     gs = theory.group_velocity(src.frequency, theta + math.pi / 2, mat.normal_stiffness, m0,
                                mat.diameter, "S")
-    rec_xy = packing.xy[model.receiver_ids]
+    first = model.realisation[model.receiver_ids] == 0         # speeds from realisation 0
+    rec_xy = packing.xy[model.receiver_ids[first]]
     src_xy = packing.xy[model.source_id]
-    measured = arrivals.measure(result.t, result.traces, rec_xy, src_xy, src.direction, src.delay,
+    measured = arrivals.measure(result.t, result.traces[first], rec_xy, src_xy, src.direction, src.delay,
                                 src.frequency, v_max=vp,
                                 box=packing.box if scene.boundary.kind == "rigid" else None)
     e = result.energy
@@ -197,7 +203,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "versions": {"taichigran": __version__, "taichi": ".".join(map(str, ti.__version__)),
                      "numpy": np.__version__, "python": platform.python_version()},
         "arch": solver.arch, "precision": scene.run.precision, "threads": result.threads,
-        "grains": model.n, "contacts": model.n_contacts,
+        "grains": model.n, "contacts": model.n_contacts, "realisations": scene.run.realisations,
         "mean_coordination": float(2 * model.n_contacts / model.n),
         "grain_mass": m0,
         "box": list(packing.box),
@@ -248,20 +254,29 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
 
 
 def _write(out: Path, scene, packing, model, result):
-    groups = np.concatenate([[g] * len(grp.positions) for g, grp in enumerate(scene.receivers)]
-                            ).astype(np.int64) if scene.receivers else np.zeros(0, np.int64)
+    """traces.npz (every receiver of every realisation), energy.npz (all realisations together),
+    frames.npz (realisation 0)."""
+    per = [g for g, grp in enumerate(scene.receivers) for _ in grp.positions]
     asked = np.array([p for grp in scene.receivers for p in grp.positions]).reshape(-1, 2)
-    src_xy = packing.xy[model.source_id]
+    reps = scene.run.realisations
+    rec_real = model.realisation[model.receiver_ids]
+    src_of = model.source_ids[rec_real]
     rec_xy = packing.xy[model.receiver_ids].reshape(-1, 2)
-    save_npz(out / "traces.npz", t=result.t, velocity=result.traces, receiver_xy=asked,
-             receiver_grain_xy=rec_xy, receiver_ids=model.receiver_ids, receiver_group=groups,
-             receiver_distance=np.linalg.norm(rec_xy - src_xy, axis=1), source_xy=src_xy,
-             source_id=model.source_id, frequency=scene.source.frequency)
+    src_xy = packing.xy[model.source_id]
+    save_npz(out / "traces.npz", t=result.t, velocity=result.traces,
+             receiver_xy=np.tile(asked, (reps, 1)), receiver_grain_xy=rec_xy,
+             receiver_ids=model.receiver_ids, receiver_group=np.tile(np.array(per, np.int64), reps),
+             receiver_distance=np.linalg.norm(rec_xy - packing.xy[src_of], axis=1),
+             realisation=rec_real, source_xy=src_xy, source_id=model.source_id,
+             frequency=scene.source.frequency)
     save_npz(out / "energy.npz", **result.energy)
     if result.frames is not None:
-        save_npz(out / "frames.npz", **result.frames, xy=packing.xy, radius=packing.radius,
-                 boundary=model.boundary, source_id=model.source_id,
-                 receiver_ids=model.receiver_ids, box=np.array(packing.box))
+        n0 = model.grains_per_realisation
+        first = model.receiver_ids[rec_real == 0]
+        save_npz(out / "frames.npz", t=result.frames["t"],
+                 velocity=result.frames["velocity"][:, :n0], displacement=result.frames["displacement"][:, :n0],
+                 xy=packing.xy[:n0], radius=packing.radius[:n0], boundary=model.boundary[:n0],
+                 source_id=model.source_id, receiver_ids=first, box=np.array(packing.box))
 
 
 def format_summary(s: dict, out: Path) -> str:

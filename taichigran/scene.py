@@ -88,6 +88,8 @@ class Run:
     precision: str = "f64"
     arch: str = "cpu"
     steps_per_launch: int = 8          # time steps fused into one kernel launch
+    realisations: int = 1              # independent packings (seed, seed + 1, ...) run together
+    time_step: float | None = None     # s; a fixed step instead of dt_safety x the critical step
 
 
 @dataclass(frozen=True)
@@ -314,6 +316,8 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
         precision=t.choice("precision", d.precision, PRECISIONS),
         arch=t.choice("arch", d.arch, ARCHS),
         steps_per_launch=t.integer("steps_per_launch", d.steps_per_launch, minimum=1),
+        realisations=t.integer("realisations", d.realisations, minimum=1),
+        time_step=t.number("time_step", None, positive=True),
     )
     if run.steps_per_launch > 64:
         t.fail("steps_per_launch", f"must be <= 64 (compile time grows with it), got {run.steps_per_launch}")

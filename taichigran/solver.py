@@ -122,6 +122,12 @@ class Solver:
             self.a.from_numpy((model.damping * dt / (2 * model.mass[:, None])).astype(_np(precision)))
         rec_slot = np.full(n, -1, np.int32)
         rec_slot[self.rec_grains] = np.arange(len(self.rec_grains), dtype=np.int32)
+        multi_source = len(model.source_ids) > 1          # realisations: one source grain each
+        if multi_source:
+            self.src_flag = ti.field(ti.i32, shape=n)
+            flag = np.zeros(n, np.int32)
+            flag[model.source_ids] = 1
+            self.src_flag.from_numpy(flag)
         self.rec_slot = ti.field(ti.i32, shape=n)
         self.rec_slot.from_numpy(rec_slot)
         self.trace = ti.Vector.field(2, real, shape=(n_rec, steps))
@@ -138,6 +144,7 @@ class Solver:
         u, v, nbr, nrm = self.u, self.v, self.nbr, self.nrm
         h_m, m, acc, trace, rslot = self.h_m, self.m, self.acc, self.trace, self.rec_slot
         kin, pot = self.kin, self.pot
+        src_flag = self.src_flag if multi_source else None
         th = self.th if rotation else None
         w = self.w if rotation else None
         ov = self.ov if contact_law else None
@@ -176,11 +183,18 @@ class Solver:
             return f, tau
 
         @ti.func
+        def is_source(i):
+            hit = i == src_id
+            if ti.static(multi_source):
+                hit = src_flag[i] > 0
+            return hit
+
+        @ti.func
         def step_grain(n: ti.i32, i: ti.i32):
             b = n % 2
             f, tau = internal_force(b, i, True)
             fs = ti.Vector([0.0, 0.0], dt=real)
-            if i == src_id:
+            if is_source(i):
                 x = math.pi * fsrc * (n * dt_ - delay)
                 r = (1.0 - 2.0 * x * x) * ti.exp(-x * x)
                 fs = ti.Vector([amp_x * r, amp_y * r], dt=real)
@@ -195,7 +209,7 @@ class Solver:
                 ci = c[i]
                 if ci[0] + ci[1] > 0:
                     acc[1] += ti.cast(dt_ * (ci * v_mid * v_mid).sum(), ti.f64)
-            if i == src_id:
+            if is_source(i):
                 acc[0] += ti.cast(dt_ * v_mid.dot(fs), ti.f64)
             v[i] = v_new
             u[1 - b, i] = u[b, i] + dt_ * v_new

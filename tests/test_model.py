@@ -72,3 +72,18 @@ def test_contact_law_opens_contacts_only_when_the_wave_beats_the_preload():
     loose = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-12}))
     assert loose.summary["contacts_opened"]["contact_steps"] > 0
     assert not np.allclose(loose.result.traces, bonded.result.traces, rtol=0, atol=1e-9)
+
+
+def test_batched_realisations_match_separate_runs():
+    """Two vacancy realisations in one launch give the traces of two separate runs."""
+    batched = simulate(make_scene(packing={"vacancy_fraction": 0.1, "seed": 5},
+                                  run={"time_step": 2.0e-7, "realisations": 2}))
+    one = [simulate(make_scene(packing={"vacancy_fraction": 0.1, "seed": s}, run={"time_step": 2.0e-7}))
+           for s in (5, 6)]
+    tr = batched.result.traces
+    assert tr.shape[0] == 2
+    assert not np.allclose(one[0].result.traces, one[1].result.traces)   # they do differ
+    for r in range(2):
+        assert np.allclose(tr[r], one[r].result.traces[0], rtol=0, atol=1e-12 * np.abs(tr).max())
+    e = batched.result.energy
+    assert e["source_work"][-1] == pytest.approx(sum(o.result.energy["source_work"][-1] for o in one))
