@@ -125,8 +125,9 @@ class Simulation:
     summary: dict
 
 
-def simulate(scene, *, progress: bool = False, threads: int | None = None) -> Simulation:
-    """Build and run `scene` without writing anything."""
+def simulate(scene, *, progress: bool = False, threads: int | None = None,
+             show: bool = False) -> Simulation:
+    """Build and run `scene` without writing anything; `show`: a live window where a display exists."""
     from .solver import Solver
 
     packing, model, dt, dt_crit, steps, t_model = prepare(scene)
@@ -138,8 +139,19 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None) -> Si
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
                     arch=scene.run.arch, steps_per_launch=scene.run.steps_per_launch, threads=threads)
-    result = solver.run(energy_every=energy_every, frame_every=frame_every,
-                        progress=Progress(scene.name, progress))
+    view = None
+    if show:                               # after the solver: it (re)initialises Taichi
+        from .live import LiveView
+        n0 = model.grains_per_realisation
+        view = LiveView.open(packing.box, packing.xy[:n0], packing.radius[:n0])
+        frame_every = frame_every or max(1, steps // 100)
+    on_frame = (lambda t, v, u: view.update(t, v[:n0], u[:n0])) if view else None
+    try:
+        result = solver.run(energy_every=energy_every, frame_every=frame_every,
+                            progress=Progress(scene.name, progress), on_frame=on_frame)
+    finally:
+        if view is not None:
+            view.close()
     summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
     summary["wall_time"] = {"model": t_model, **result.wall,
                             "simulation_total": time.perf_counter() - t0}
@@ -152,7 +164,7 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: --out must be a folder, and this is a file")
-    sim = simulate(scene, progress=progress, threads=threads)
+    sim = simulate(scene, progress=progress, threads=threads, show=show)
     summary = sim.summary
     t0 = time.perf_counter()
     _write(out, scene, sim.packing, sim.model, sim.result)

@@ -252,9 +252,10 @@ class Solver:
         self._advance, self._advance1, self._energy = advance, advance1, energy
         self.setup_time = time.perf_counter() - t0
 
-    def run(self, *, energy_every: int, frame_every: int = 0, progress=None) -> Result:
+    def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None) -> Result:
         """Advance `steps` steps from rest. Energy samples every `energy_every` steps (also the
-        blow-up check), wavefield frames every `frame_every` steps (0: none)."""
+        blow-up check), wavefield frames every `frame_every` steps (0: none), each also handed to
+        `on_frame(t, velocity, displacement)` (e.g. a live window)."""
         import taichi as ti
 
         steps, K = self.steps, self.K
@@ -285,6 +286,8 @@ class Solver:
                 f_t.append(n * self.dt)
                 f_u.append(self.u.to_numpy()[b].astype(np.float32))
                 f_v.append(self.v.to_numpy().astype(np.float32))
+                if on_frame is not None:
+                    on_frame(f_t[-1], f_v[-1], f_u[-1])
             if progress is not None:
                 progress(n, steps)
         ti.sync()
