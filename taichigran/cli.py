@@ -17,6 +17,8 @@ from .errors import SimulationError, UserError
 VERB_MODULES = (
     "taichigran.run",
     "taichigran.render",
+    "taichigran.rte",
+    "taichigran.fitting",
 )
 
 

@@ -350,21 +350,23 @@ class _Problem:
         self.Q, _ = np.linalg.qr(self.A)
         self.p = self.A.shape[1]
         self.T = n_smooth * dt
+        e0 = t_fit[0] - 0.5 * self.T
+        i_lo = np.rint((t_fit - 0.5 * self.T - e0) / dt).astype(int)
+        edges = e0 + dt * np.arange(i_lo[-1] + n_smooth + 1)
+        self.edges = (edges, i_lo, i_lo + n_smooth)
 
     def model(self, l):
         """Smoothed model [n_traces, n] (1/m^2) for mean free path l."""
         out = np.empty(self.y.shape)
-        # boxcar over [t - T/2, t + T/2]: cumulative energy at the window edges, differenced
-        lo = self.t - 0.5 * self.T
-        hi = self.t + 0.5 * self.T
+        # boxcar over [t - T/2, t + T/2]: cumulative energy on the grid of window edges (spacing dt,
+        # shared by neighbouring windows), differenced N samples apart
+        edges, i_lo, i_hi = self.edges
         for k, (d, w) in enumerate(self.geometry):
-            acc = np.zeros(self.t.size)
-            chunk = max(1, int(1e6 // self.t.size))
+            acc = np.zeros(edges.size)
+            chunk = max(1, int(1e6 // edges.size))
             for i in range(0, d.size, chunk):
-                dd = d[i:i + chunk, None]
-                e = _cumulative_free(dd, hi[None, :], l, self.v) - _cumulative_free(dd, lo[None, :], l, self.v)
-                acc += w[i:i + chunk] @ e
-            out[k] = acc / self.T
+                acc += w[i:i + chunk] @ _cumulative_free(d[i:i + chunk, None], edges[None, :], l, self.v)
+            out[k] = (acc[i_hi] - acc[i_lo]) / self.T
         return out
 
     def residual(self, l):
@@ -417,8 +419,10 @@ def _geometry(n_traces, velocity, t_max, distance, source, receiver, box, reflec
     geo, direct = [], []
     if distance is not None:
         d = distance
-        if np.ndim(d) == 0:
-            d = [d] * n_traces
+        if isinstance(d, (int, float, np.number)) or (isinstance(d, np.ndarray) and d.ndim == 0):
+            d = [float(d)] * n_traces
+        elif isinstance(d, np.ndarray) and d.ndim == 1 and n_traces == 1 and d.size > 1:
+            d = [d]
         if len(d) != n_traces:
             raise ValueError(f"{len(d)} distances for {n_traces} traces")
         for dk in d:
@@ -431,8 +435,13 @@ def _geometry(n_traces, velocity, t_max, distance, source, receiver, box, reflec
     if source is None or receiver is None or box is None:
         raise ValueError("give distance= (free space) or source=, receiver= and box= (box model)")
     rec = receiver
-    if np.ndim(rec) == 1:
-        rec = [rec] * n_traces if n_traces > 1 else [rec]
+    if isinstance(rec, (list, tuple)) and len(rec) == 2 and all(np.ndim(x) == 0 for x in rec):
+        rec = [rec] * n_traces
+    elif isinstance(rec, np.ndarray):
+        if rec.ndim == 1:
+            rec = [rec] * n_traces
+        elif rec.ndim == 2 and n_traces == 1 and rec.shape[0] != 1:
+            rec = [rec]
     if len(rec) != n_traces:
         raise ValueError(f"{len(rec)} receivers for {n_traces} traces")
     for rk in rec:
@@ -534,7 +543,8 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     at_hi = hi - x_best < 0.02
 
     r_best, _ = prob.residual(l_best)
-    tau = _autocorrelation_time(r_best, E.shape[0])
+    # a boxcar of N samples correlates the residual over at least N samples
+    tau = max(_autocorrelation_time(r_best, E.shape[0]), float(n_smooth))
     dof = max(y.size - prob.p - 1, 1)
     s2 = s_min / dof
     delta = stats.chi2.ppf(confidence, 1) * s2 * tau + 1e-12 * max(s_min, 1e-30)
@@ -548,12 +558,13 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
                 inner = x_best if abs(grid[idx] - x_best) > 0 else grid[idx - direction]
                 try:
                     return math.exp(optimize.brentq(lambda x: prob.misfit(x) - level, inner, grid[idx],
-                                                    xtol=1e-10)), False
+                                                    xtol=1e-5)), False
                 except ValueError:
                     return math.exp(grid[idx]), False
         return math.exp(grid[-1] if direction > 0 else grid[0]), True
 
     (low, open_lo), (high, open_hi) = side(-1), side(+1)
+    low, high = min(low, l_best), max(high, l_best)
     # other local minima of the scan that are nearly as good
     loc = [i for i in range(1, grid.size - 1) if s_grid[i] <= s_grid[i - 1] and s_grid[i] <= s_grid[i + 1]
            and abs(i - k) > 2 and s_grid[i] < level]
@@ -585,10 +596,10 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
             warn.append(f"mean free path {l_best:.3g} m exceeds the source-receiver distance "
                         f"{direct.min():.3g} m: single-scattering regime, l is poorly constrained")
         n_windows = (duration + dt) / T
-        if duration < 3 * l_best / v or n_windows < 10:
+        if duration < 3 * l_best / v or n_windows < 5:
             flags.append("short_window")
             warn.append(f"short fit window: {duration:.3g} s is {duration * v / l_best:.3g} mean free "
-                        f"times and {n_windows:.3g} smoothing windows (want >= 3 and >= 10)")
+                        f"times and {n_windows:.3g} smoothing windows (want >= 3 and >= 5)")
         if open_lo or open_hi:
             flags.append("interval_open")
             warn.append("the misfit stays within the interval threshold up to a search bound: "
