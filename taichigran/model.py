@@ -42,6 +42,7 @@ class Model:
     source_ids: np.ndarray = None       # [n_sources] grains driven by the source (one per realisation)
     realisation: np.ndarray = None      # [N] which realisation each grain belongs to
     grains_per_realisation: int = 0
+    lattice: bool = False               # slot s = lattice direction s x 60 degrees (normals known)
 
     def __post_init__(self):
         if self.source_ids is None:
@@ -155,7 +156,7 @@ def merge(models: list) -> Model:
                  dashpot_coefficient=first.dashpot_coefficient,
                  source_ids=np.array([m.source_id + o for m, o in zip(models, offsets)], np.int64),
                  realisation=np.concatenate([np.full(m.n, r) for r, m in enumerate(models)]),
-                 grains_per_realisation=first.n)
+                 grains_per_realisation=first.n, lattice=all(m.lattice for m in models))
 
 
 def build(scene, packing: Packing) -> Model:
@@ -176,11 +177,19 @@ def build(scene, packing: Packing) -> Model:
     slots = max(int(counts.max()) if len(counts) else 0, 1)
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     slot = np.arange(len(both_i)) - start[both_i]
+    # a triangular lattice (with vacancies or not): slot s holds the neighbour in direction s x 60
+    # degrees, so the kernels know every normal at compile time and read none from memory
+    d = packing.xy[both_j] - packing.xy[both_i]
+    angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
+    code = np.mod(np.rint(angle), 6).astype(np.int64)
+    lattice = bool(len(code)) and np.allclose(angle, np.rint(angle), atol=1e-9, rtol=0) \
+        and len(np.unique(both_i * 6 + code)) == len(code)
+    if lattice:
+        slots, slot = 6, code
     neighbour = np.full((n, slots), -1, np.int32)
     normal = np.zeros((n, slots, 2))
     overlap = np.zeros((n, slots))
     neighbour[both_i, slot] = both_j
-    d = packing.xy[both_j] - packing.xy[both_i]
     normal[both_i, slot] = d / np.linalg.norm(d, axis=1)[:, None]
     overlap[both_i, slot] = both_ov + (mat.initial_overlap if mat.contact_law == "contact" else 0.0)
 
@@ -215,4 +224,5 @@ def build(scene, packing: Packing) -> Model:
     return Model(packing=packing, mass=mass, inertia=inertia, radius=radius, neighbour=neighbour,
                  normal=normal, overlap=overlap, wall_k=wall_k, damping=damping, boundary=boundary,
                  k_n=mat.normal_stiffness, k_s=mat.shear_stiffness, contact_law=mat.contact_law,
-                 source_id=source_id, receiver_ids=receiver_ids, dashpot_coefficient=c_n)
+                 source_id=source_id, receiver_ids=receiver_ids, dashpot_coefficient=c_n,
+                 lattice=lattice)

@@ -86,6 +86,10 @@ class Solver:
         n_rec = max(len(self.rec_grains), 1)
         rotation, damped, walls = model.rotation, model.damped, model.walls
         contact_law = model.contact_law == "contact"
+        lattice = model.lattice and slots == 6
+        lattice_normals = [[math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)] for s in range(6)]
+        uniform_mass = bool(np.all(model.mass == model.mass[0]))
+        h_m0 = float(dt / model.mass[0])
 
         # --- state
         self.u = ti.Vector.field(2, real, shape=(2, n))
@@ -95,12 +99,17 @@ class Solver:
             self.w = ti.field(real, shape=n)
         # --- model (static)
         self.nbr = ti.field(ti.i32, shape=(n, slots))
-        self.nrm = ti.Vector.field(2, real, shape=(n, slots))
-        self.h_m = ti.field(real, shape=n)            # dt / m
+        nb = model.neighbour.astype(np.int32)
+        empty = nb < 0                 # padding: the grain itself with a zero normal, so no branch
+        nb[empty] = np.nonzero(empty)[0]
+        self.nbr.from_numpy(nb)
+        self.nrm = None                # lattice: the normals are compile-time constants
+        if not lattice:
+            self.nrm = ti.Vector.field(2, real, shape=(n, slots))
+            self.nrm.from_numpy(model.normal.astype(_np(precision)))
         self.m = ti.field(real, shape=n)
-        self.nbr.from_numpy(model.neighbour.astype(np.int32))
-        self.nrm.from_numpy(model.normal.astype(np.float32 if precision == "f32" else np.float64))
         self.m.from_numpy(model.mass.astype(_np(precision)))
+        self.h_m = ti.field(real, shape=n)            # dt / m
         self.h_m.from_numpy((dt / model.mass).astype(_np(precision)))
         if contact_law:
             self.ov = ti.field(real, shape=(n, slots))
@@ -161,19 +170,23 @@ class Solver:
             ui = u[b, i]
             f = ti.Vector([0.0, 0.0], dt=real)
             tau = ti.cast(0.0, real)
-            for s in range(slots):
+            for s in ti.static(range(slots)):      # empty slots point to i itself, n0 = 0
                 j = nbr[i, s]
-                if j >= 0:
+                n0 = ti.Vector([0.0, 0.0], dt=real)
+                if ti.static(lattice):
+                    n0 = ti.Vector(lattice_normals[s], dt=real)
+                else:
                     n0 = nrm[i, s]
-                    du = u[b, j] - ui
-                    stretch = n0.dot(du)
-                    if ti.static(contact_law):
-                        if stretch > ov[i, s]:
-                            stretch = ov[i, s]
-                            if ti.static(count_open):
-                                ti.atomic_add(acc[2], 1.0)
-                    f += k_n * stretch * n0
-                    if ti.static(rotation):
+                du = u[b, j] - ui
+                stretch = n0.dot(du)
+                if ti.static(contact_law):
+                    if stretch > ov[i, s]:
+                        stretch = ov[i, s]
+                        if ti.static(count_open):
+                            ti.atomic_add(acc[2], 1.0)
+                f += k_n * stretch * n0
+                if ti.static(rotation):
+                    if j != i:                 # an empty slot has no tangential spring
                         t0 = ti.Vector([-n0[1], n0[0]])
                         slip = t0.dot(du) - rad[i] * th[b, i] - rad[j] * th[b, j]
                         f += k_s * slip * t0
@@ -200,10 +213,13 @@ class Solver:
                 fs = ti.Vector([amp_x * r, amp_y * r], dt=real)
                 f += fs
             v_old = v[i]
-            v_new = v_old + h_m[i] * f
+            hm = ti.cast(h_m0, real)
+            if ti.static(not uniform_mass):
+                hm = h_m[i]
+            v_new = v_old + hm * f
             if ti.static(damped):
                 ai = a[i]
-                v_new = ((1.0 - ai) * v_old + h_m[i] * f) / (1.0 + ai)
+                v_new = ((1.0 - ai) * v_old + hm * f) / (1.0 + ai)
             v_mid = 0.5 * (v_old + v_new)
             if ti.static(damped):
                 ci = c[i]
