@@ -35,6 +35,7 @@ from scipy import optimize, special, stats
 
 TWO_PI = 2.0 * math.pi
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(24)
+_GL6 = np.polynomial.legendre.leggauss(6)     # for single samples (short spans in u)
 _TINY = 1e-300
 
 
@@ -115,17 +116,18 @@ def _cumulative_free(r, t, l, v, coherent=True):
     return out
 
 
-def _window_gl(r, t0, t1, l, v, b, coherent=True):
+def _window_gl(r, t0, t1, l, v, b, coherent=True, rule=None):
     """int_{t0}^{t1} E dt with absorption by Gauss-Legendre in u, t = (r / v) cosh u."""
+    nodes, weights = rule if rule is not None else (_GL_NODES, _GL_WEIGHTS)
     r, t0, t1 = np.broadcast_arrays(r, t0, t1)
     ua = np.arccosh(np.maximum(v * t0 / r, 1.0))
     ub = np.arccosh(np.maximum(v * t1 / r, 1.0))
     half = 0.5 * (ub - ua)
     mid = 0.5 * (ub + ua)
-    u = mid[..., None] + half[..., None] * _GL_NODES
+    u = mid[..., None] + half[..., None] * nodes
     rr = r[..., None]
     f = np.exp(-(rr / l) * np.exp(-u) - b * (rr / v) * np.cosh(u))
-    out = half * (f @ _GL_WEIGHTS) / (TWO_PI * l * v)
+    out = half * (f @ weights) / (TWO_PI * l * v)
     if coherent:
         ta = r / v
         hit = (t0 < ta) & (t1 >= ta)
@@ -350,6 +352,7 @@ class _Problem:
         self.Q, _ = np.linalg.qr(self.A)
         self.p = self.A.shape[1]
         self.T = n_smooth * dt
+        self.b0 = 0.0   # absorption (1/s) applied inside the smoothing window (see fit)
         e0 = t_fit[0] - 0.5 * self.T
         i_lo = np.rint((t_fit - 0.5 * self.T - e0) / dt).astype(int)
         edges = e0 + dt * np.arange(i_lo[-1] + n_smooth + 1)
@@ -360,13 +363,22 @@ class _Problem:
         out = np.empty(self.y.shape)
         # boxcar over [t - T/2, t + T/2]: cumulative energy on the grid of window edges (spacing dt,
         # shared by neighbouring windows), differenced N samples apart
+        # (with absorption b0 inside the window: exp(b0 t) int G exp(-b0 t') dt', cell by cell)
         edges, i_lo, i_hi = self.edges
+        b0 = self.b0
         for k, (d, w) in enumerate(self.geometry):
             acc = np.zeros(edges.size)
-            chunk = max(1, int(1e6 // edges.size))
+            chunk = max(1, int((1e6 if b0 == 0 else 1.5e5) // edges.size))
             for i in range(0, d.size, chunk):
-                acc += w[i:i + chunk] @ _cumulative_free(d[i:i + chunk, None], edges[None, :], l, self.v)
+                dd = d[i:i + chunk, None]
+                if b0 == 0:
+                    acc += w[i:i + chunk] @ _cumulative_free(dd, edges[None, :], l, self.v)
+                else:
+                    cells = _window_gl(dd, edges[None, :-1], edges[None, 1:], l, self.v, b0, rule=_GL6)
+                    acc[1:] += w[i:i + chunk] @ np.cumsum(cells, axis=1)
             out[k] = (acc[i_hi] - acc[i_lo]) / self.T
+            if b0:
+                out[k] *= np.exp(b0 * self.t)
         return out
 
     def residual(self, l):
@@ -530,14 +542,27 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
         bounds = (1e-3 * direct.min(), 1e2 * max(direct.max(), v * (tf[-1] - tf[0])))
     lo, hi = math.log(bounds[0]), math.log(bounds[1])
     grid = np.linspace(lo, hi, 41)
-    s_grid = np.array([prob.misfit(x) for x in grid])
-    k = int(np.nanargmin(s_grid))
-    a, b_ = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
-    res = optimize.minimize_scalar(prob.misfit, bounds=(a, b_), method="bounded",
-                                   options={"xatol": 1e-9})
-    x_best, s_min = float(res.x), float(res.fun)
-    if s_grid[k] < s_min:
-        x_best, s_min = float(grid[k]), float(s_grid[k])
+
+    def search():
+        s_grid = np.array([prob.misfit(x) for x in grid])
+        k = int(np.nanargmin(s_grid))
+        res = optimize.minimize_scalar(prob.misfit, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]),
+                                       method="bounded", options={"xatol": 1e-9})
+        x_best, s_min = float(res.x), float(res.fun)
+        if s_grid[k] < s_min:
+            x_best, s_min = float(grid[k]), float(s_grid[k])
+        return s_grid, k, x_best, s_min
+
+    s_grid, k, x_best, s_min = search()
+    if fit_absorption:
+        # the linear term -b t treats absorption as constant over a smoothing window; put the fitted
+        # b inside the window integral and refit until it settles (exact for the smoothed model)
+        for _ in range(3):
+            b_now = float(prob.linear(math.exp(x_best))[0][-1])
+            if n_smooth == 1 or b_now <= 0 or abs(b_now - prob.b0) <= 1e-4 * b_now:
+                break
+            prob.b0 = b_now
+            s_grid, k, x_best, s_min = search()
     l_best = math.exp(x_best)
     at_lo = x_best - lo < 0.02
     at_hi = hi - x_best < 0.02
