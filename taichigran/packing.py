@@ -88,4 +88,7 @@ def build(scene_packing, diameter: float) -> Packing:
     p = scene_packing
     if p.kind == "hexagonal":
         return hexagonal(p.width, p.height, diameter, p.vacancy_fraction, p.seed)
+    if p.kind in ("jittered", "random"):
+        from . import disorder          # Taichi kernels, imported only when asked for
+        return disorder.build(p, diameter)
     raise ValueError(f"unknown packing kind {p.kind!r}")

@@ -23,7 +23,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from .errors import UserError
 
-PACKING_KINDS = ("hexagonal",)
+PACKING_KINDS = ("hexagonal", "jittered", "random")   # jittered, random: taichigran.disorder
 BOUNDARY_KINDS = ("rigid", "absorbing", "free")
 DASHPOTS = ("matched", "eq11")
 CONTACT_LAWS = ("bonded", "contact")
@@ -51,6 +51,9 @@ class Packing:
     height: float = 10.8e-3            # m
     vacancy_fraction: float = 0.0      # fraction of grains removed at random
     seed: int = 1
+    radius_spread: float = 0.0         # jittered, random: radii R (1 + s xi), xi uniform in [-1, 1]
+    target_porosity: float | None = None  # jittered, random: 1 - solid fraction of the generated
+    #                                    packing (default: jittered the lattice's, random 0.15)
 
 
 @dataclass(frozen=True)
@@ -281,10 +284,19 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
         height=t.number("height", d.height, positive=True),
         vacancy_fraction=t.number("vacancy_fraction", d.vacancy_fraction, nonnegative=True, maximum=0.9),
         seed=t.integer("seed", d.seed, minimum=0),
+        radius_spread=t.number("radius_spread", d.radius_spread, nonnegative=True, maximum=0.5),
+        target_porosity=t.number("target_porosity", d.target_porosity, positive=True, maximum=0.5),
     )
     for key, size in (("width", packing.width), ("height", packing.height)):
         if size < 2 * material.diameter:
             t.fail(key, f"must hold at least two grains (>= {2 * material.diameter:g} m), got {size:g}")
+    if packing.kind == "hexagonal":
+        for key in ("radius_spread", "target_porosity"):
+            if getattr(packing, key) != getattr(d, key):
+                t.fail(key, 'applies to kind = "jittered" or "random" (hexagonal: use vacancy_fraction)')
+    elif packing.vacancy_fraction > 0 and material.contact_law == "contact":
+        t.fail("vacancy_fraction", f"must be 0 for a relaxed {packing.kind} packing with the contact law "
+                                   "(removing grains unbalances its rest forces); set target_porosity")
 
     t = _Table(raw.get("boundary", {}), where, "boundary", tuple(f.name for f in dataclasses.fields(Boundary)))
     d = Boundary()
