@@ -535,7 +535,8 @@ def _plot(path, t, dt, frequency, cfg, fits_for_plot, models, primary):
             if f is None:
                 continue
             lab = (f"{'box' if m == 'box' else 'free-space'} RTE, l = "
-                   + (f"{f.mean_free_path * 1e3:.3g} mm" if f.ok else "none (at bound)"))
+                   + (f"{f.mean_free_path * 1e3:.3g} mm" if f.ok else
+                      "none (no scattering)" if "no_scattering" in f.flags else "none (at a bound)"))
             ax.plot(f.t * us, f.model_curve[0] / scale, color="red", lw=1.4 if m == primary else 1.0,
                     ls="-" if m == primary else "--", label=lab)
         ax.axvspan(t0 * us, t1 * us, color="tab:blue", alpha=0.05)
@@ -549,31 +550,38 @@ def _plot(path, t, dt, frequency, cfg, fits_for_plot, models, primary):
                      + (f"{v:.4g} m/s ({entry['velocity_source']})" if v else "?"))
         ax.legend(fontsize=7, loc="lower left")
     ax = fig.add_subplot(gs[1, :])
-    labels, xs = [], 0
+    labels, xs, vals, misses = [], 0, [], []
     colors = {"window_end": "tab:blue", "velocity": "tab:orange", "smoothing": "tab:green"}
+    names = {"window_end": lambda r: f"t1 {r['window_end'] * us:.0f} µs",
+             "velocity": lambda r: f"v {r['velocity_source']} {r['velocity']:.0f}",
+             "smoothing": lambda r: f"smooth {r['smoothing_periods']:g}"}
     for gi, (entry, _, _) in enumerate(fits_for_plot):
-        sens = entry.get("sensitivity") or {}
-        for key, rows in sens.items():
+        for key, rows in (entry.get("sensitivity") or {}).items():
             for r in rows:
-                lab = {"window_end": lambda r: f"t1 {r['window_end'] * us:.0f} µs",
-                       "velocity": lambda r: f"v {r['velocity_source']}",
-                       "smoothing": lambda r: f"smooth {r['smoothing_periods']:g}"}[key](r)
+                lab = names[key](r)
                 labels.append(f"{lab}\n{entry['name']}" if n > 1 else lab)
                 lval = r["mean_free_path"]
                 if lval is not None:
                     lo, hi = r["interval"]
                     ax.errorbar([xs], [lval * 1e3], yerr=[[(lval - lo) * 1e3], [(hi - lval) * 1e3]],
                                 fmt="o", color=colors[key], capsize=3)
+                    vals.append(lval * 1e3)
                 else:
-                    ax.plot([xs], [0], marker="x", color=colors[key])
+                    misses.append((xs, colors[key]))
                 xs += 1
         xs += 1
         labels.append("")
+    if vals:
+        ax.set_yscale("log")
+        ax.set_ylim(min(vals) / 3, max(vals) * 3)
+    for x, c in misses:   # no result: a cross on the bottom axis
+        ax.plot([x], [0.03], marker="x", color=c, ms=9, transform=ax.get_xaxis_transform())
     if labels:
         ax.set_xticks(range(len(labels)))
         ax.set_xticklabels(labels, rotation=60, fontsize=6)
-    ax.set(ylabel="mean free path (mm)", title="sensitivity (x: no result, fit at its bound)")
-    ax.grid(alpha=0.3)
+    ax.set(ylabel="mean free path (mm)",
+           title="sensitivity of l (primary model): window end, velocity, smoothing; x = no result")
+    ax.grid(alpha=0.3, which="both")
     save_figure(fig, path, dpi=110)
     plt.close(fig)
 
@@ -595,7 +603,7 @@ def format_table(result: dict) -> str:
             iv = d.get("interval") or [None, None]
             note = ", ".join(d.get("flags", [])) or d.get("error") or ""
             if d.get("error") is None and lval is None and "no_scattering" in d.get("flags", []):
-                note = "NO SCATTERING DETECTED (fit ran to its upper bound)"
+                note = "NO SCATTERING DETECTED (no finite mean free path fits; see warnings)"
             v = g["velocity"]
             lines.append(f"{g['name'][:15]:<16}{g['distance'] * 1e3:>8.3f}  {m:<5} "
                          f"{(f'{v:.0f}' if v else '-'):>8} {g['velocity_source']:<9}{_fmt_mm(lval):>8}  "

@@ -238,7 +238,9 @@ class Fit:
     """Result of `fit`. Lengths in m, times in s, absorption in 1/s.
 
     mean_free_path is NaN (and interval (NaN, NaN)) when there is no result: the optimum ran to a
-    search bound (`at_bound`; `best` keeps where it stopped). misfit is the rms of the log-energy
+    search bound (`at_bound`; `best` keeps where it stopped), or no multiple scattering is resolved
+    (flag "no_scattering": the best l exceeds the distance and the interval reaches 10 times it or
+    the search bound). misfit is the rms of the log-energy
     residual (natural log units). `flags` are short codes, `warnings` the sentences to show a user.
     """
 
@@ -267,6 +269,7 @@ class Fit:
 
     @property
     def ok(self) -> bool:
+        """True when there is a mean free path to report (not at a bound, scattering resolved)."""
         return not self.at_bound and math.isfinite(self.mean_free_path)
 
     def to_dict(self) -> dict:
@@ -615,6 +618,12 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
         flags.append("at_bound")
         warn.append(f"the fit ran to its lower bound (l < {bounds[0]:.3g} m): the envelope does not look "
                     "like Eq. 2 (window before the arrivals, or noise); no mean free path is reported")
+    elif l_best > direct.min() and (open_hi or high > 10 * direct.max()):
+        at_bound = False
+        flags.append("no_scattering")
+        warn.append(f"no multiple scattering resolved: the best mean free path ({l_best:.3g} m) exceeds "
+                    f"the distance ({direct.min():.3g} m) and the misfit allows l up to "
+                    f"{'the search bound' if open_hi else f'{high:.3g} m'}; no mean free path is reported")
     else:
         if l_best > direct.min():
             flags.append("single_scattering")
@@ -641,9 +650,10 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
         warn.append(f"fitted absorption is negative ({b_fit:.3g} 1/s): energy decays slower than Eq. 2 "
                     "allows (boundary reflections? wrong velocity?)")
 
+    no_result = at_bound or "no_scattering" in flags
     return Fit(
-        mean_free_path=math.nan if at_bound else l_best,
-        interval=(math.nan, math.nan) if at_bound else (low, high),
+        mean_free_path=math.nan if no_result else l_best,
+        interval=(math.nan, math.nan) if no_result else (low, high),
         absorption=b_fit, absorption_interval=b_int, misfit=misfit, at_bound=at_bound, model=kind,
         velocity=v, window=(float(tf[0]), float(tf[-1])), smoothing=T if n_smooth > 1 else 0.0,
         n_points=int(y.size), n_independent=float(n_ind), best=l_best, bounds=tuple(bounds),
@@ -678,17 +688,46 @@ def _fit_velocity(t, E, vbounds, *, window, smoothing, **kw):
     res = optimize.minimize_scalar(score, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, 8)]),
                                    method="bounded", options={"xatol": 1e-4})
     best = run(float(res.x))
-    # velocity interval from the misfit profile (same threshold logic as for l, on rms misfit)
+    x_best = float(res.x)
+    if vals[k] < best.misfit:
+        x_best = float(grid[k])
+        best = run(x_best)
+    # velocity interval from the misfit profile (same threshold as for l: chi2_1 s^2 tau)
     n = best.n_points
+    conf = kw.get("confidence", 0.95)
     s_min = best.misfit ** 2 * n
-    level = s_min * (1 + stats.chi2.ppf(0.95, 1) * (n / best.n_independent) / max(n - 3, 1))
-    inside = [math.exp(x) for x, s in zip(grid, vals) if (s ** 2) * n <= level] + [best.velocity]
+    level = s_min * (1 + stats.chi2.ppf(conf, 1) * (n / best.n_independent) / max(n - 3, 1)) + 1e-24
+
+    def excess(x):
+        return score(x) ** 2 * n - level
+
+    ends, open_end = [], False
+    for direction, edge in ((-1, 0), (+1, grid.size - 1)):
+        outside = [i for i in (range(k - 1, -1, -1) if direction < 0 else range(k + 1, grid.size))
+                   if excess(grid[i]) > 0]
+        if outside:
+            try:
+                ends.append(math.exp(optimize.brentq(excess, x_best, grid[outside[0]], xtol=1e-4)))
+            except ValueError:
+                ends.append(math.exp(grid[outside[0]]))
+        else:
+            ends.append(math.exp(grid[edge]))
+            open_end = True
     warn, flags = list(best.warnings), list(best.flags) + ["velocity_fitted"]
-    if abs(res.x - grid[0]) < 1e-3 or abs(grid[-1] - res.x) < 1e-3:
+    at_bound = best.at_bound
+    lo_b, hi_b = math.log(v_lo), math.log(v_hi)
+    if x_best - lo_b < 0.02 or hi_b - x_best < 0.02:
         flags.append("velocity_at_bound")
-        warn.append(f"the fitted velocity ran to a bound of ({v_lo:.4g}, {v_hi:.4g}) m/s")
-    return Fit(**{**best.__dict__, "warnings": tuple(warn), "flags": tuple(flags),
-                  "velocity_interval": (min(inside), max(inside))})
+        warn.append(f"the fitted velocity ran to a bound of ({v_lo:.4g}, {v_hi:.4g}) m/s: no result")
+        at_bound = True
+    elif open_end:
+        flags.append("velocity_unconstrained")
+        warn.append("the misfit barely changes with the velocity over the range searched: the data "
+                    "constrain v l, not v and l apart")
+    lbest = best.mean_free_path if not at_bound else math.nan
+    return Fit(**{**best.__dict__, "warnings": tuple(warn), "flags": tuple(flags), "at_bound": at_bound,
+                  "mean_free_path": lbest, "interval": best.interval if not at_bound else (math.nan, math.nan),
+                  "velocity_interval": (min(ends[0], best.velocity), max(ends[1], best.velocity))})
 
 
 # --------------------------------------------------------------------------------------------------

@@ -101,7 +101,7 @@ def test_single_scattering_regime_flagged():
     rng = np.random.default_rng(3)
     noisy = rte.fit(T, samples(R, l=long) * rng.lognormal(0, 0.5, T.size), velocity=V, distance=R,
                     smoothing=SMOOTH)
-    assert noisy.at_bound or {"single_scattering", "poorly_constrained"} & set(noisy.flags)
+    assert not noisy.ok or {"single_scattering", "poorly_constrained"} & set(noisy.flags)
     assert not ("single_scattering" in rte.fit(T, samples(R), velocity=V, distance=R).flags)
 
 
@@ -210,7 +210,7 @@ def test_fit_run_absorbing(tmp_path):
 def test_fit_run_rigid_box(tmp_path):
     box = (1e-3, 2e-3, 31e-3, 12.8e-3)                       # corner not at the origin
     run = make_run(tmp_path / "rigid", kind="rigid", box=box, src=(16e-3, 7.4e-3), distances=(9e-3,),
-                   n_per=2, fit_table={"smoothing": 3.0})
+                   n_per=2, fit_table={"smoothing": 3.0, "sensitivity": False})
     out = fitting.fit_run(run, velocity="group")
     g = out["groups"][0]
     assert out["models"] == ["free", "box"] and g["model"] == "box"

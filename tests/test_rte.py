@@ -158,10 +158,8 @@ def test_bad_parameters():
 
 
 def test_figure1_and_cli(tmp_path, monkeypatch, capsys):
-    out = rte.plot_figure1(tmp_path / "fig1.png")
-    assert out.stat().st_size > 10_000
     monkeypatch.setattr(cli, "VERB_MODULES", ("taichigran.rte",))
     monkeypatch.chdir(tmp_path)
     assert cli.main(["rte"]) == 0
-    assert (tmp_path / "rte.png").is_file()
+    assert (tmp_path / "rte.png").stat().st_size > 10_000
     assert "rte.png" in capsys.readouterr().out
