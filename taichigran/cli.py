@@ -16,6 +16,7 @@ from .errors import SimulationError, UserError
 # Modules that provide verbs, in the order --help lists them. None imports Taichi at import time.
 VERB_MODULES = (
     "taichigran.run",
+    "taichigran.bench",
     "taichigran.render",
     "taichigran.rte",
     "taichigran.fitting",

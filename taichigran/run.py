@@ -138,7 +138,8 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None,
     frame_every = max(1, int(round(fi / dt))) if fi else 0
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
-                    arch=scene.run.arch, steps_per_launch=scene.run.steps_per_launch, threads=threads)
+                    arch=scene.run.arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
+                    dt_critical=dt_crit)
     view = None
     if show:                               # after the solver: it (re)initialises Taichi
         from .live import LiveView
@@ -189,6 +190,26 @@ def _finite(x):
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def _boundary_text(scene, model) -> str:
+    """How the boundary is modelled, in words."""
+    b = scene.boundary
+    if b.kind == "rigid":
+        return ("walls as contacts: a linear spring Kn between each grain touching the box edge "
+                "and the immovable wall, along the wall normal (no friction)")
+    if b.kind == "absorbing":
+        return (f"dashpots on the outermost grain of each row and column: normal "
+                f"c = {model.dashpot_coefficient:.4g} kg/s"
+                + (" (Eq. 11 as printed)" if b.dashpot == "eq11" else
+                   " = sqrt(Kn m) with the disk mass; tangential c / sqrt(3)"))
+    if b.kind == "layer":
+        return (f"graded damping layer of {b.layer_grains} grains outside the "
+                f"region on every side ({int(np.count_nonzero(model.boundary == 1))} grains added): "
+                f"mass-proportional gamma = {b.layer_damping:g} sqrt(Kn/m) "
+                f"(d/L)^{b.layer_power:g}, then dashpots c = "
+                f"{model.dashpot_coefficient:.4g} kg/s = sqrt(Kn m) on its outermost grains")
+    return "no wall, no dashpot"
+
+
 def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     import taichi as ti
 
@@ -220,15 +241,9 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "grain_mass": m0,
         "box": list(packing.box),
         "boundary_grains": int(np.count_nonzero(model.boundary)),
-        "boundary_model": {
-            "rigid": "walls as contacts: a linear spring Kn between each grain touching the box edge "
-                     "and the immovable wall, along the wall normal (no friction)",
-            "absorbing": f"dashpots on the outermost grain of each row and column: normal "
-                         f"c = {model.dashpot_coefficient:.4g} kg/s"
-                         + (" (Eq. 11 as printed)" if scene.boundary.dashpot == "eq11" else
-                            " = sqrt(Kn m) with the disk mass; tangential c / sqrt(3)"),
-            "free": "no wall, no dashpot",
-        }[scene.boundary.kind],
+        "boundary_model": _boundary_text(scene, model),
+        "layer_grains_added": int(np.count_nonzero(model.boundary == 1)) if scene.boundary.kind == "layer"
+        else 0,
         "source_grain": int(model.source_id), "source_xy": src_xy.tolist(),
         "receiver_grains": model.receiver_ids.tolist(),
         "dt": dt, "dt_critical": dt_crit,
@@ -260,7 +275,11 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
             "linearised_geometry": True,
             "linearised_geometry_ok": result.max_displacement / mat.diameter < 1e-3,
             "neighbour_search_in_loop": False,
+            "lattice_normals_compiled_in": model.lattice,
+            "uniform_mass_compiled_in": bool(np.all(model.mass == model.mass[0])),
             "steps_per_launch": scene.run.steps_per_launch,
+            "threads": result.threads or "all",
+            "gravity": False,
         },
     }
 

@@ -71,12 +71,14 @@ class Solver:
     """Taichi fields and kernels for one model; `run` owns the time loop."""
 
     def __init__(self, model, source, *, dt: float, steps: int, precision: str = "f64",
-                 arch: str = "cpu", steps_per_launch: int = 8, threads: "int | None" = None):
+                 arch: str = "cpu", steps_per_launch: int = 8, threads: "int | None" = None,
+                 dt_critical: "float | None" = None):
         import taichi as ti
 
         t0 = time.perf_counter()
         self.arch = init_taichi(arch, precision, threads)
         self.model, self.source, self.dt, self.steps = model, source, dt, steps
+        self.dt_critical = dt_critical
         self.precision, self.threads = precision, threads
         self.K = steps_per_launch
         real = ti.f32 if precision == "f32" else ti.f64
@@ -322,13 +324,15 @@ class Solver:
                       threads=self.threads)
 
     def _check(self, n: int, kin: float, pot: float, work: float):
-        """Stop a blow-up before it writes garbage: in a stable run K and P are never negative and
-        K + P never exceeds the source work."""
+        """Stop a blow-up before it writes garbage. The discrete energy H = K + P equals the source
+        work less the absorbed energy, and for each mode of frequency w, H >= K (1 - (w dt / 2)^2);
+        so a stable run has K <= W / (1 - s^2), s = dt / dt_critical. Growth past that is a blow-up."""
         scale = max(abs(work), 1e-300)
         if not (math.isfinite(kin) and math.isfinite(pot)):
             raise SimulationError(f"non-finite energy at step {n} (t = {n * self.dt:.3e} s); "
                                   f"the time step is unstable: lower [run] dt_safety")
-        if kin > 1.05 * scale + 1e-30 or pot < -0.05 * scale - 1e-30:
+        s = min(self.dt / self.dt_critical, 0.999) if self.dt_critical else 0.0
+        if kin > 1.05 * scale / (1 - s * s) + 1e-30:
             raise SimulationError(
                 f"energy grew without a source at step {n} (t = {n * self.dt:.3e} s): kinetic "
                 f"{kin:.3e} J against source work {work:.3e} J; the time step is unstable: lower "
