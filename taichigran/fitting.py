@@ -184,14 +184,21 @@ def _get(d, *keys):
 
 
 def _velocities(summary):
-    """Available transport velocities: {choice: m/s}."""
-    out = {}
+    """Available transport velocities: ({choice: m/s}, warnings). A speed more than 3 times off
+    Eq. 10's vP either way is reported and left out (a failed pick, not a speed)."""
+    out, warn = {}, []
     for name, keys in (("eq10", ("theory", "vp_eq10")), ("group", ("theory", "vp_group_source_frequency")),
                        ("measured", ("measured", "vp"))):
         v = _get(summary, *keys)
         if _number(v) and v > 0:
             out[name] = float(v)
-    return out
+    ref = out.get("eq10")
+    for name in [k for k in out if k != "eq10"]:
+        if ref and not ref / 3 <= out[name] <= 3 * ref:
+            warn.append(f"summary.json {name} velocity {out[name]:.4g} m/s is implausible next to Eq. 10's "
+                        f"{ref:.4g} m/s; left out")
+            del out[name]
+    return out, warn
 
 
 def _choose_velocity(choice, available, where):
@@ -331,7 +338,8 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     origin = np.array(box4[:2], float) if box_ok else np.zeros(2)
     box_wh = (float(box4[2] - box4[0]), float(box4[3] - box4[1])) if box_ok else None
 
-    available = _velocities(summary)
+    available, vwarn = _velocities(summary)
+    warnings += vwarn
     v_used, v_label, vwarn = _choose_velocity(cfg.velocity, available, where)
     warnings += vwarn
     smoothing_s = cfg.smoothing / frequency if cfg.smoothing > 0 else 0.0

@@ -1,5 +1,6 @@
 """Mean-free-path inversion (rte.fit) on synthetic Eq. 2 envelopes, and the run-folder
 post-processor (fitting.fit_run, the [fit] table, the `fit` verb) on synthetic run folders."""
+import dataclasses
 import json
 import math
 
@@ -245,6 +246,12 @@ def test_fit_run_config_and_overrides(tmp_path):
     assert out["groups"][0]["velocity_source"] == "user"
     with pytest.raises(UserError, match="measured"):
         fitting.fit_run(run, velocity="measured")               # null in summary.json
+    summary = json.loads((run / "summary.json").read_text())
+    summary["measured"]["vp"] = 4.55e297                        # a failed pick
+    (run / "summary.json").write_text(json.dumps(summary))
+    out = fitting.fit_run(run, config=fitting.FitConfig())
+    assert "measured" not in out["velocities_available"]
+    assert any("implausible" in w for w in out["warnings"])
 
 
 def test_parse_fit_table():
@@ -254,6 +261,9 @@ def test_parse_fit_table():
     assert cfg == fitting.FitConfig(model="both", velocity=950.0, window=(1e-5, 9e-5), smoothing=4.0,
                                     fit_absorption=True, envelope="quadrature", bandpass=(2e5, 6e5))
     assert fitting.parse_fit_table({}, "x") == fitting.FitConfig()
+    # what the scene stores in summary.json (dataclasses.asdict) parses back to the same config
+    assert fitting.parse_fit_table(dataclasses.asdict(cfg), "summary.json") == cfg
+    assert fitting.parse_fit_table(dataclasses.asdict(fitting.FitConfig()), "s") == fitting.FitConfig()
     with pytest.raises(AttributeError):
         cfg.model = "free"                                      # frozen
     cases = [({"modle": "box"}, "unknown key 'modle'"), ({"model": "rigid"}, "model"),
