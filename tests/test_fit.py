@@ -244,6 +244,11 @@ def test_fit_run_config_and_overrides(tmp_path):
     assert abs(g["mean_free_path"] / L - 1) < 1e-3
     out = fitting.fit_run(run, velocity=1000.0)
     assert out["groups"][0]["velocity_source"] == "user"
+    # Hilbert envelope of the band-passed velocity: the same l (the band-pass costs 0.2 %)
+    out = fitting.fit_run(run, velocity="group", config=fitting.FitConfig(
+        envelope="quadrature", bandpass=True, sensitivity=False))
+    assert out["bandpass"] == [200e3, 600e3] and out["envelope"] == "quadrature"
+    assert abs(out["groups"][0]["mean_free_path"] / L - 1) < 5e-3
     with pytest.raises(UserError, match="measured"):
         fitting.fit_run(run, velocity="measured")               # null in summary.json
     summary = json.loads((run / "summary.json").read_text())
