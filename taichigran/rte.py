@@ -321,8 +321,8 @@ def smoothing_samples(duration, dt):
     """Odd number of samples of a moving average of about `duration` s at spacing dt (>= 1)."""
     if duration is None or duration <= 0:
         return 1
-    n = int(round(float(duration) / dt))
-    return max(1, n + 1 - n % 2) if n % 2 == 0 else max(1, n)
+    n = max(1, int(round(float(duration) / dt)))
+    return n if n % 2 else n + 1
 
 
 class _Problem:
@@ -501,7 +501,12 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     longest of distance and v * window length) and a bounded Brent search around the best point. The
     interval is where the misfit stays below S_min + chi2_1(confidence) s^2 tau, with s^2 the residual
     variance and tau the residual's integrated autocorrelation time (correlated samples count once).
-    An optimum within 2 % (in l) of a bound is at_bound: no result (NaN), flagged.
+    An optimum within 2 % (in l) of a bound is at_bound: no result (NaN), flagged. Flags: at_bound,
+    no_scattering (upper bound, or l > distance with an interval reaching 10 times the distance: no
+    result either), single_scattering (l > distance), short_window (< 3 mean free times or < 5
+    smoothing windows), interval_open, poorly_constrained (interval wider than a factor 2),
+    multiple_minima, negative_absorption; with a fitted velocity also velocity_fitted,
+    velocity_at_bound (no result), velocity_unconstrained.
     """
     t = np.asarray(t, float)
     E = _as_traces(energy)
