@@ -220,6 +220,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     gp = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P")
     gs = theory.group_velocity(src.frequency, theta + math.pi / 2, mat.normal_stiffness, m0,
                                mat.diameter, "S")
+    gp_dt = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P", dt=dt)
     first = model.realisation[model.receiver_ids] == 0         # speeds from realisation 0
     rec_xy = packing.xy[model.receiver_ids[first]]
     src_xy = packing.xy[model.source_id]
@@ -253,6 +254,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
             "vp_eq10": vp, "vs_eq10": vs,
             "vp_group_source_frequency": _finite(gp["group"]),
             "vs_group_source_frequency": _finite(gs["group"]),
+            "vp_group_source_frequency_with_dt": _finite(gp_dt["group"]),
             "vp_phase_source_frequency": _finite(gp["phase"]),
             "vs_phase_source_frequency": _finite(gs["phase"]),
             "direction_deg": math.degrees(theta),

@@ -87,7 +87,7 @@ class ReceiverGroup:
 @dataclass(frozen=True)
 class Run:
     duration: float = 100e-6           # s
-    dt_safety: float = 0.5             # fraction of the critical time step
+    dt_safety: float = 0.1             # fraction of the critical time step (README: accuracy)
     precision: str = "f64"
     arch: str = "cpu"
     steps_per_launch: int = 8          # time steps fused into one kernel launch

@@ -285,15 +285,26 @@ class Solver:
         f_t, f_v, f_u = [], [], []
         t_loop = time.perf_counter()
         n = 0
+        first_launch = {}                  # compile + one launch of each kernel, kept out of the loop time
+
+        def launch(kernel, name, arg):
+            if name in first_launch:
+                kernel(arg)
+                return
+            t = time.perf_counter()
+            kernel(arg)
+            ti.sync()
+            first_launch[name] = time.perf_counter() - t
+
         for stop in stops:
             while stop - n >= K:
-                self._advance(n)
+                launch(self._advance, "advance", n)
                 n += K
             while n < stop:
-                self._advance1(n)
+                launch(self._advance1, "advance1", n)
                 n += 1
             if n % max(energy_every, 1) == 0 or n == steps:
-                self._energy(n)
+                launch(self._energy, "energy", n)
                 acc = self.acc.to_numpy()
                 kin, pot = float(self.kin[None]), float(self.pot[None])
                 e_t.append((n - 0.5) * self.dt if n else 0.0)
@@ -309,7 +320,7 @@ class Solver:
             if progress is not None:
                 progress(n, steps)
         ti.sync()
-        loop_time = time.perf_counter() - t_loop
+        loop_time = time.perf_counter() - t_loop - sum(first_launch.values())
         acc = self.acc.to_numpy()
         traces = self.trace.to_numpy()[: len(self.rec_grains)][self.rec_index]
         energy = {"t": np.array(e_t), "kinetic": np.array(e_kin), "potential": np.array(e_pot),
@@ -319,7 +330,8 @@ class Solver:
             frames = {"t": np.array(f_t), "velocity": np.stack(f_v), "displacement": np.stack(f_u)}
         return Result(t=np.arange(steps) * self.dt, traces=traces, energy=energy, frames=frames,
                       steps=steps, dt=self.dt,
-                      wall={"setup": self.setup_time, "time_loop": loop_time},
+                      wall={"setup": self.setup_time, "first_launches": sum(first_launch.values()),
+                            "time_loop": loop_time},
                       opened_contact_steps=int(acc[2]), max_displacement=float(acc[3]),
                       threads=self.threads)
 

@@ -55,9 +55,19 @@ def frequencies(q: np.ndarray, theta: float, k: float, m: float, a: float) -> np
     return np.sqrt(np.maximum(eig[:, ::-1], 0.0))
 
 
-def group_velocity(f: float, theta: float, k: float, m: float, a: float, branch: str = "P") -> dict:
+def group_velocity(f: float, theta: float, k: float, m: float, a: float, branch: str = "P",
+                   dt: float | None = None) -> dict:
     """Phase and group velocity (m/s) of the P-like (longitudinal) or S-like branch at frequency f,
-    along theta. Returns nan where the branch does not reach f within the first zone."""
+    along theta. Returns nan where the branch does not reach f within the first zone.
+    With `dt`, of the lattice as the central-difference scheme propagates it: a wave of frequency f
+    has the wavenumber of the lattice frequency w_lat = (2 / dt) sin(w dt / 2), and its group
+    velocity is (d w_lat / dq) / cos(w dt / 2)."""
+    if dt is not None:
+        w = 2 * math.pi * f
+        if w * dt / 2 >= math.pi / 2:
+            return {"phase": math.nan, "group": math.nan, "q": math.nan}
+        lat = group_velocity(2 / dt * math.sin(w * dt / 2) / (2 * math.pi), theta, k, m, a, branch)
+        return {"phase": w / lat["q"], "group": lat["group"] / math.cos(w * dt / 2), "q": lat["q"]}
     col = 0 if branch == "P" else 1
     q_edge = 4 * math.pi / (math.sqrt(3) * a)                       # beyond any zone boundary
     q = np.linspace(0, q_edge, 4001)[1:]

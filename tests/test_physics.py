@@ -13,6 +13,7 @@ from conftest import make_scene
 
 D = 0.70e-3
 ROW = math.sqrt(3) / 2 * D
+DT_CRIT = theory.critical_dt(3e9, theory.disk_mass(D, 2650.0, 1.0))
 
 
 def balance(sim):
@@ -36,16 +37,26 @@ def test_long_wavelength_p_speed_is_eq10():
     assert abs(vp / phase - 1) < 0.005
 
 
-def test_400khz_arrival_follows_dispersion_not_eq10():
-    """At 0.6 f_max the lattice's group velocity is 25 % below Eq. 10; the arrivals say so."""
-    sim = simulate(make_scene(packing={"width": 30e-3, "height": 30e-3}, boundary={"kind": "absorbing"},
+@pytest.mark.parametrize("dt_safety", [0.1, 0.5])
+def test_400khz_arrival_follows_dispersion_not_eq10(dt_safety):
+    """At 0.6 f_max the lattice's group velocity is 25 % below Eq. 10; the direct wave 30 grains
+    from the source travels at the group velocity of the lattice as the scheme discretises it in
+    time (PHYSICS.md; theory.group_velocity with dt), which at dt_safety 0.5 is 6 % above the
+    continuous-time value. Nearer receivers read lower: the 2D near field delays the envelope."""
+    sim = simulate(make_scene(packing={"width": 50e-3, "height": 30e-3}, boundary={"kind": "absorbing"},
                               source={"position": [15e-3, 15e-3]},
-                              receivers=[{"ring": {"radius": 7e-3, "count": 8}}],
-                              run={"duration": 30e-6}))
+                              receivers=[{"position": [15e-3 + d, 15e-3]} for d in (7e-3, 14e-3, 21e-3)],
+                              run={"duration": 40e-6, "dt_safety": dt_safety}))
     s = sim.summary
-    vp, group, eq10 = s["measured"]["vp"], s["theory"]["vp_group_source_frequency"], s["theory"]["vp_eq10"]
-    assert abs(vp / group - 1) < 0.05
-    assert abs(vp / eq10 - 1) > 0.15
+    far = s["measured"]["picks"][-1]["speed"]
+    with_dt = s["theory"]["vp_group_source_frequency_with_dt"]
+    continuous = s["theory"]["vp_group_source_frequency"]
+    assert abs(far / with_dt - 1) < 0.03
+    assert abs(far / s["theory"]["vp_eq10"] - 1) > 0.2
+    if dt_safety == 0.5:                  # the time-discretisation shift is real and measured
+        assert abs(far - with_dt) < abs(far - continuous)
+    speeds = [p["speed"] for p in s["measured"]["picks"]]
+    assert speeds == sorted(speeds)
 
 
 @pytest.mark.parametrize("precision, bound", [("f64", 1e-9), ("f32", 1e-5)])
@@ -94,29 +105,30 @@ def _receiver1(kind, width, height, shift=(0.0, 0.0), dashpot="matched"):
                               boundary={"kind": kind, "dashpot": dashpot},
                               source={"position": [sx, sy]},
                               receivers=[{"position": [sx + 10 * D, sy]}],
-                              run={"duration": 32e-6}))
-    return sim.result.t, sim.result.traces[0]
+                              run={"duration": 32e-6, "time_step": 0.1 * DT_CRIT}))
+    return sim.result.traces[0], sim.result.energy
 
 
 def test_matched_dashpot_absorbs_the_reflection():
     """Receiver 1 (10 grains from the source, 5 from the wall): the reflected wave is the trace
     minus that of a domain 14 mm larger on every side (same lattice), where nothing has come back
-    yet. Energy absorbed = 1 - E_reflected(absorbing) / E_reflected(rigid). A crude prototype
-    reached about 73 %; the 1D theory (PHYSICS.md) says the 400 kHz band is hard for a dashpot."""
+    yet. Energy absorbed = 1 - E_reflected(absorbing) / E_reflected(rigid), as in the paper's
+    Fig. 4(c). A crude prototype reached about 73 %; the 1D theory (PHYSICS.md) says the 400 kHz
+    band is hard for a dashpot. Eq. 11 as printed (46 times too weak) hardly absorbs: what it
+    'gains' against the rigid wall at one receiver is the free surface's other reflection."""
     w, h = 30 * D, 32 * ROW + D
     grow = (20 * D, 24 * ROW)
-    t, ref = _receiver1("rigid", w + 2 * grow[0], h + 2 * grow[1], shift=grow)
-    refl = {name: _receiver1(kind, w, h, dashpot=dashpot)[1] - ref for name, kind, dashpot in
-            (("rigid", "rigid", "matched"), ("absorbing", "absorbing", "matched"),
+    ref, _ = _receiver1("rigid", w + 2 * grow[0], h + 2 * grow[1], shift=grow)
+    runs = {name: _receiver1(kind, w, h, dashpot=dashpot) for name, kind, dashpot in
+            (("rigid", "rigid", "matched"), ("matched", "absorbing", "matched"),
              ("eq11", "absorbing", "eq11"))}
-
-    def energy(x):
-        return np.sum(x ** 2)
-
-    absorbed = 1 - energy(refl["absorbing"]) / energy(refl["rigid"])
-    absorbed_eq11 = 1 - energy(refl["eq11"]) / energy(refl["rigid"])
-    print(f"matched dashpot absorbs {absorbed:.3f} of the reflected energy, Eq. 11 as printed "
-          f"{absorbed_eq11:.3f}")
-    assert energy(refl["rigid"]) > 0.1 * energy(ref)       # the reflection is really there
-    assert absorbed > 0.65                                 # measured 0.70
-    assert absorbed_eq11 < 0.25                            # measured 0.14
+    reflected = {name: np.sum((trace - ref) ** 2) for name, (trace, _) in runs.items()}
+    absorbed = {name: 1 - reflected[name] / reflected["rigid"] for name in ("matched", "eq11")}
+    budget = {name: e["absorbed"][-1] / e["source_work"][-1] for name, (_, e) in runs.items()}
+    print(f"reflected energy absorbed at Receiver 1: matched {absorbed['matched']:.3f}, Eq. 11 as "
+          f"printed {absorbed['eq11']:.3f}; share of the source work absorbed by 32 us: matched "
+          f"{budget['matched']:.3f}, Eq. 11 {budget['eq11']:.3f}")
+    assert reflected["rigid"] > 0.1 * np.sum(ref ** 2)          # the reflection is really there
+    assert absorbed["matched"] > 0.75                             # measured 0.84
+    assert absorbed["eq11"] < absorbed["matched"] - 0.25
+    assert budget["matched"] > 0.5 and budget["eq11"] < 0.15      # measured 0.63 and 0.094

@@ -38,7 +38,7 @@ def run_cli(tmp_path, text, capsys, name="scene.toml"):
     (GOOD.replace("position = [5e-3, 3e-3]", "position = [5e-3, -3e-3]"), "[source] position"),
     (GOOD.replace("duration = 5e-6", "duration = 1e-9"), "[run] duration: 1e-09 s is shorter than one time step"),
     (GOOD.replace('[run]', '[run]\nprecision = "f16"'), "[run] precision: must be one of f32, f64"),
-    (GOOD.replace('[packing]', '[boundary]\nkind = "sticky"\n[packing]'), "[boundary] kind: must be one of rigid, absorbing, free"),
+    (GOOD.replace('[packing]', '[boundary]\nkind = "sticky"\n[packing]'), "[boundary] kind: must be one of rigid, absorbing"),
     (GOOD.replace("[[receivers]]\nposition = [8e-3, 3e-3]", "[[receivers]]\nring = { radius = 2e-3, count = 0 }"), "count: must be >= 1"),
     ("name = [unclosed", "not a valid TOML file"),
 ])
