@@ -35,7 +35,7 @@ from scipy import optimize, special, stats
 
 TWO_PI = 2.0 * math.pi
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(24)
-_GL6 = np.polynomial.legendre.leggauss(6)     # for single samples (short spans in u)
+_GL8 = np.polynomial.legendre.leggauss(8)     # for the short spans between window edges
 _TINY = 1e-300
 
 
@@ -356,10 +356,11 @@ class _Problem:
         self.p = self.A.shape[1]
         self.T = n_smooth * dt
         self.b0 = 0.0   # absorption (1/s) applied inside the smoothing window (see fit)
+        # window edges lie on the half-sample grid; keep each needed edge once
         e0 = t_fit[0] - 0.5 * self.T
         i_lo = np.rint((t_fit - 0.5 * self.T - e0) / dt).astype(int)
-        edges = e0 + dt * np.arange(i_lo[-1] + n_smooth + 1)
-        self.edges = (edges, i_lo, i_lo + n_smooth)
+        need = np.unique(np.concatenate([i_lo, i_lo + n_smooth]))
+        self.edges = (e0 + dt * need, np.searchsorted(need, i_lo), np.searchsorted(need, i_lo + n_smooth))
 
     def model(self, l):
         """Smoothed model [n_traces, n] (1/m^2) for mean free path l."""
@@ -369,7 +370,13 @@ class _Problem:
         # (with absorption b0 inside the window: exp(b0 t) int G exp(-b0 t') dt', cell by cell)
         edges, i_lo, i_hi = self.edges
         b0 = self.b0
+        # an image at distance d adds at most exp(-d^2 / (2 l v t)) (diffuse) and exp(-d / l)
+        # (coherent) to the sum: beyond d^2 = 120 l v t_max both are below e^-60, left out
+        d_keep = math.sqrt(120.0 * l * self.v * edges[-1])
         for k, (d, w) in enumerate(self.geometry):
+            if d.size > 1 and d.max() > d_keep:
+                near = d <= d_keep
+                d, w = d[near], w[near]
             acc = np.zeros(edges.size)
             chunk = max(1, int((1e6 if b0 == 0 else 1.5e5) // edges.size))
             for i in range(0, d.size, chunk):
@@ -377,7 +384,7 @@ class _Problem:
                 if b0 == 0:
                     acc += w[i:i + chunk] @ _cumulative_free(dd, edges[None, :], l, self.v)
                 else:
-                    cells = _window_gl(dd, edges[None, :-1], edges[None, 1:], l, self.v, b0, rule=_GL6)
+                    cells = _window_gl(dd, edges[None, :-1], edges[None, 1:], l, self.v, b0, rule=_GL8)
                     acc[1:] += w[i:i + chunk] @ np.cumsum(cells, axis=1)
             out[k] = (acc[i_hi] - acc[i_lo]) / self.T
             if b0:
@@ -542,8 +549,11 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     p_lin = (1 if common_source else E.shape[0]) + int(bool(fit_absorption))
     if n < p_lin + 3:
         raise ValueError(f"only {n} usable samples in the fit window ({t0:g}, {t1:g}) s")
-    tf = t[sel]
-    y = np.log(smooth[:, sel])
+    # smoothed samples are correlated over N samples: fit every stride-th (4 per smoothing window)
+    stride = max(1, n_smooth // 4)
+    keep = np.flatnonzero(sel)[::stride]
+    tf = t[keep]
+    y = np.log(smooth[:, keep])
     prob = _Problem(tf, dt, n_smooth, y, geo, v, fit_absorption, common_source)
 
     if bounds is None:
@@ -577,7 +587,7 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
 
     r_best, _ = prob.residual(l_best)
     # a boxcar of N samples correlates the residual over at least N samples
-    tau = max(_autocorrelation_time(r_best, E.shape[0]), float(n_smooth))
+    tau = max(_autocorrelation_time(r_best, E.shape[0]), n_smooth / stride)
     dof = max(y.size - prob.p - 1, 1)
     s2 = s_min / dof
     delta = stats.chi2.ppf(confidence, 1) * s2 * tau + 1e-12 * max(s_min, 1e-30)
