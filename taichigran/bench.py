@@ -209,17 +209,29 @@ def run_accuracy(safeties, arch, progress) -> list[dict]:
         for safety in safeties:
             sim = simulate(scene(safety, precision))
             r = sim.result
-            err = np.linalg.norm(r.traces - spline(r.t)) / np.linalg.norm(spline(r.t))
+            truth = spline(r.t)
+            err = np.linalg.norm(r.traces - truth) / np.linalg.norm(truth)
+            env, env_ref = (_energy_envelope(x, r.dt) for x in (r.traces, truth))
+            env_err = np.linalg.norm(env - env_ref) / np.linalg.norm(env_ref)
             vp = sim.summary["measured"]["vp"]
             row = {"precision": precision, "dt_safety": safety, "steps": r.steps,
                    "wall_per_simulated_us": r.wall["time_loop"] / (r.steps * r.dt * 1e6),
-                   "trace_error": float(err), "vp_measured": vp,
+                   "trace_error": float(err), "envelope_error": float(env_err), "vp_measured": vp,
                    "vp_error_vs_dispersion": vp / group - 1,
                    "energy_balance_error": sim.summary["energy"]["balance_error_relative"]}
-            progress(f"{precision} dt_safety {safety:.2f}: trace error {err:.2e}, "
+            progress(f"{precision} dt_safety {safety:.2f}: trace error {err:.2e}, envelope error "
+                     f"{env_err:.2e}, "
                      f"{row['wall_per_simulated_us'] * 1e3:.2f} ms per simulated us")
             rows.append(row)
     return rows
+
+
+def _energy_envelope(traces, dt, frequency=400e3):
+    """|v|^2 smoothed over one source period: the energy envelope an RTE fit compares."""
+    w = max(1, int(round(1 / (frequency * dt))))
+    e = np.sum(traces ** 2, axis=-1)
+    kernel = np.ones(w) / w
+    return np.stack([np.convolve(x, kernel, mode="same") for x in e])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -318,9 +330,11 @@ def table(result: dict) -> str:
                          f"{r['taichi_all_threads']:>10.3g} {r['numpy']:>10.3g} {r['speedup_vs_numpy']:>8.1f} "
                          f"{r['bytes_per_grain_step']:>7} {r['fraction_of_bound']:>8.0%}")
     if "accuracy" in result:
-        lines.append(f"\n{'prec':>4} {'dt_safety':>9} {'trace err':>10} {'vp err':>8} {'ms/us':>7}")
+        lines.append(f"\n{'prec':>4} {'dt_safety':>9} {'trace err':>10} {'env err':>9} {'vp err':>8} "
+                     f"{'ms/us':>7}")
         for r in result["accuracy"]:
             lines.append(f"{r['precision']:>4} {r['dt_safety']:>9.2f} {r['trace_error']:>10.2e} "
+                         f"{r['envelope_error']:>9.2e} "
                          f"{r['vp_error_vs_dispersion']:>8.1%} {r['wall_per_simulated_us'] * 1e3:>7.2f}")
     if "scenes" in result:
         lines.append("")
