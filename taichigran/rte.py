@@ -636,7 +636,7 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     elif l_best > direct.min() and (open_hi or high > 10 * direct.max()):
         at_bound = False
         flags.append("no_scattering")
-        warn.append(f"no multiple scattering resolved: the best mean free path ({l_best:.3g} m) exceeds "
+        warn.append(f"no scattering detected: the best mean free path ({l_best:.3g} m) exceeds "
                     f"the distance ({direct.min():.3g} m) and the misfit allows l up to "
                     f"{'the search bound' if open_hi else f'{high:.3g} m'}; no mean free path is reported")
     else:
