@@ -48,13 +48,14 @@ import numpy as np
 from .errors import UserError
 from .packing import Packing, hexagonal
 
-GENERATOR_VERSION = 1      # part of the cache key: bump when generation changes its output
+GENERATOR_VERSION = 2      # part of the cache key: bump when generation changes its output
 GROW_FROM = 0.6            # radii start at this fraction of their final value
 GROW_STEPS = 2000          # FIRE steps over which the radii grow to their final value
 TOLERANCE = 1e-6           # equilibrium: max |net force| < TOLERANCE x mean contact force
 MAX_STEPS = 400_000
 SKIN = 0.15                # Verlet skin, in diameters D
 SLOTS = 16                 # neighbour-list slots per grain
+BLOCK = 128                # grains per block of the deterministic reductions
 JAM_COORDINATION = 2.5     # below this mean z (non-rattlers) the packing has no force network
 DEFAULT_RANDOM_POROSITY = 0.15
 
@@ -230,6 +231,10 @@ def generate(kind: str, width: float, height: float, diameter: float, radius_spr
         lo = np.array(box[:2]) + r[:, None]
         hi = np.array(box[2:]) - r[:, None]
         xy0 = lo + rng.random((n, 2)) * np.maximum(hi - lo, 0.0)
+        # grains in rows of cells (memory order follows space: neighbours' data stay in cache)
+        cell = np.floor(xy0 / (2 * R)).astype(np.int64)
+        order = np.lexsort((cell[:, 0], cell[:, 1]))
+        xy0, r = xy0[order], r[order]
     else:
         raise ValueError(f"unknown disordered packing kind {kind!r}")
 
@@ -313,7 +318,10 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
     ncx = max(int((x1 - x0) / cell), 1)
     ncy = max(int((y1 - y0) / cell), 1)
     csx, csy = (x1 - x0) / ncx, (y1 - y0) / ncy
-    cap = int(math.ceil(csx * csy / (math.pi * float(r_final.min()) ** 2) * 1.3)) + 4
+    # cell capacity: a dense packing's worth, or what the random placement crowds into one cell
+    ix = np.clip(((xy0 / D - [x0, y0]) // [csx, csy]).astype(int), 0, [ncx - 1, ncy - 1])
+    crowd = int(np.bincount(ix[:, 0] * ncy + ix[:, 1]).max())
+    cap = max(int(math.ceil(csx * csy / (math.pi * float(r_final.min()) ** 2) * 1.3)), crowd) + 6
 
     x = ti.Vector.field(2, ti.f64, shape=n)
     v = ti.Vector.field(2, ti.f64, shape=n)
@@ -326,6 +334,8 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
     cell_n = ti.field(ti.i32, shape=(ncx, ncy))
     cell_i = ti.field(ti.i32, shape=(ncx, ncy, cap))
     flags = ti.field(ti.i32, shape=2)                # cell overflow, list overflow
+    nb = (n + BLOCK - 1) // BLOCK
+    part = ti.field(ti.f64, shape=(nb, 5))           # per-block partial sums
 
     x.from_numpy(xy0 / D)
     r0.from_numpy(r_final)
@@ -372,49 +382,63 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
             xref[i] = x[i]
 
     @ti.kernel
-    def forces(scale: ti.f64) -> ti.types.vector(6, ti.f64):
-        for i in range(n):
-            ri = r0[i] * scale
-            fi = ti.Vector([0.0, 0.0], ti.f64)
-            for k in range(nc[i]):
-                j = nl[i, k]
-                d = x[j] - x[i]
-                dist = d.norm()
-                ov = ri + r0[j] * scale - dist
-                if ov > 0 and dist > 1e-12:
-                    fi -= ov / dist * d
-            p = x[i]
-            fi[0] += ti.max(x0 - (p[0] - ri), 0.0) - ti.max(p[0] + ri - x1, 0.0)
-            fi[1] += ti.max(y0 - (p[1] - ri), 0.0) - ti.max(p[1] + ri - y1, 0.0)
-            f[i] = fi
-        # power, |F|^2, |v|^2, max |F|, max |x - xref|^2, sum of overlaps (serial: deterministic sums)
-        out = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], ti.f64)
+    def forces(scale: ti.f64) -> ti.types.vector(5, ti.f64):
+        # per block of BLOCK grains (in parallel): forces and partial power, |F|^2, |v|^2, max |F|,
+        # max |x - xref|^2; then the blocks in order: sums that do not depend on the thread count
+        for b in range(nb):
+            acc = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], ti.f64)
+            for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, n)):
+                ri = r0[i] * scale
+                fi = ti.Vector([0.0, 0.0], ti.f64)
+                for k in range(nc[i]):
+                    j = nl[i, k]
+                    d = x[j] - x[i]
+                    dist = d.norm()
+                    ov = ri + r0[j] * scale - dist
+                    if ov > 0 and dist > 1e-12:
+                        fi -= ov / dist * d
+                p = x[i]
+                fi[0] += ti.max(x0 - (p[0] - ri), 0.0) - ti.max(p[0] + ri - x1, 0.0)
+                fi[1] += ti.max(y0 - (p[1] - ri), 0.0) - ti.max(p[1] + ri - y1, 0.0)
+                f[i] = fi
+                acc[0] += fi.dot(v[i])
+                acc[1] += fi.dot(fi)
+                acc[2] += v[i].dot(v[i])
+                acc[3] = ti.max(acc[3], fi.norm())
+                dd = p - xref[i]
+                acc[4] = ti.max(acc[4], dd.dot(dd))
+            for c in ti.static(range(5)):
+                part[b, c] = acc[c]
+        out = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], ti.f64)
         ti.loop_config(serialize=True)
-        for i in range(n):
-            out[0] += f[i].dot(v[i])
-            out[1] += f[i].dot(f[i])
-            out[2] += v[i].dot(v[i])
-            out[3] = ti.max(out[3], f[i].norm())
-            dd = x[i] - xref[i]
-            out[4] = ti.max(out[4], dd.dot(dd))
-            ri = r0[i] * scale
-            for k in range(nc[i]):
-                j = nl[i, k]
-                if j > i:
-                    ov = ri + r0[j] * scale - (x[j] - x[i]).norm()
-                    if ov > 0:
-                        out[5] += ov
+        for b in range(nb):
+            out[0] += part[b, 0]
+            out[1] += part[b, 1]
+            out[2] += part[b, 2]
+            out[3] = ti.max(out[3], part[b, 3])
+            out[4] = ti.max(out[4], part[b, 4])
         return out
 
     @ti.kernel
-    def count_contacts(scale: ti.f64) -> ti.i32:
-        c = 0
-        for i in range(n):
-            for k in range(nc[i]):
-                j = nl[i, k]
-                if j > i and (r0[i] + r0[j]) * scale - (x[j] - x[i]).norm() > 0:
-                    c += 1
-        return c
+    def contact_stats(scale: ti.f64) -> ti.types.vector(2, ti.f64):
+        """(number of overlapping pairs, sum of their overlaps), in block order."""
+        for b in range(nb):
+            cnt, tot = 0.0, 0.0
+            for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, n)):
+                for k in range(nc[i]):
+                    j = nl[i, k]
+                    ov = (r0[i] + r0[j]) * scale - (x[j] - x[i]).norm()
+                    if j > i and ov > 0:
+                        cnt += 1.0
+                        tot += ov
+            part[b, 0] = cnt
+            part[b, 1] = tot
+        out = ti.Vector([0.0, 0.0], ti.f64)
+        ti.loop_config(serialize=True)
+        for b in range(nb):
+            out[0] += part[b, 0]
+            out[1] += part[b, 1]
+        return out
 
     @ti.kernel
     def step(dt: ti.f64, cv: ti.f64, cf: ti.f64):
@@ -425,7 +449,7 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
 
     # FIRE (Bitzek et al. 2006), semi-implicit Euler
     dt0 = 0.05 * math.sqrt(m_min)
-    dt_max = 0.25 * math.sqrt(m_min)
+    dt_max = 0.35 * math.sqrt(m_min)
     dt_min = 0.02 * dt0
     n_min, f_inc, f_dec, alpha0, f_alpha = 5, 1.1, 0.5, 0.1, 0.99
     dt, alpha, since_neg = dt0, alpha0, 0
@@ -436,14 +460,12 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
     for k in range(1, max_steps + 1):
         if k <= grow_steps:
             scale = grow_from + (1 - grow_from) * k / grow_steps
-        s = forces(scale)
-        power, f2, v2, fmax, disp2, ov_sum = (float(c) for c in s)
+        power, f2, v2, fmax, disp2 = (float(c) for c in forces(scale))
         if disp2 > (SKIN / 2) ** 2 * 0.9 or k <= grow_steps and k % 50 == 0:
             build_lists(scale)
-            s = forces(scale)
-            power, f2, v2, fmax, disp2, ov_sum = (float(c) for c in s)
+            power, f2, v2, fmax, disp2 = (float(c) for c in forces(scale))
         if k > grow_steps and k % 20 == 0:
-            contacts = count_contacts(scale)
+            contacts, ov_sum = (float(c) for c in contact_stats(scale))
             mean_f = ov_sum / contacts if contacts else 0.0
             residual = fmax / mean_f if mean_f > 0 else (0.0 if fmax == 0 else float("inf"))
             report(k, residual)
@@ -489,3 +511,86 @@ class Progress:
             print(f"{self.label}: {'relaxed' if converged else 'NOT relaxed'} after {k} FIRE steps "
                   f"(residual force {residual:.1e}), {time.perf_counter() - self.t0:.1f} s",
                   file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# The `packing` verb
+
+
+def add_cli(sub):
+    p = sub.add_parser("packing", help="build a scene's packing, draw it and print its statistics",
+                       description="Build (or load from the cache) the packing a scene asks for, print "
+                       "its porosity, coordination, rattlers and size distribution, and draw it with "
+                       "its contacts coloured by the rest contact force Kn x overlap. No waves are run.")
+    p.add_argument("scene", help="scene file: a bundled name or a path")
+    p.add_argument("--out", type=Path, help="PNG to write (default runs/<scene name>/packing.png)")
+    p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                   help="override any scene key, the value in TOML syntax (repeatable)")
+    p.add_argument("--no-cache", action="store_true", help="generate anew, ignoring the packing cache")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args) -> int:
+    from . import packing as packing_mod, scene as scene_mod
+
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or key.count(".") != 1:
+            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. packing.radius_spread=0.2")
+        try:
+            overrides[key] = scene_mod.tomllib.loads(f"v = {value}")["v"]
+        except scene_mod.tomllib.TOMLDecodeError:
+            overrides[key] = value
+    scene = scene_mod.load(args.scene, overrides)
+    if scene.packing.kind == "hexagonal":
+        packing = packing_mod.build(scene.packing, scene.material.diameter)
+    else:
+        packing = build(scene.packing, scene.material.diameter, progress=True, cache=not args.no_cache)
+    stats = statistics(packing, scene.material.normal_stiffness)
+    out = args.out or Path("runs") / scene.name / "packing.png"
+    draw(packing, out, normal_stiffness=scene.material.normal_stiffness,
+         title=f"{scene.name}: {scene.packing.kind}, porosity {stats['porosity']:.3f}, "
+               f"z = {stats['mean_coordination']:.2f}")
+    print(f"{scene.name}: " + format_statistics(stats))
+    print(f"  wrote {out}")
+    return 0
+
+
+def draw(p: Packing, path, *, normal_stiffness: float = 1.0, title: str = "", max_px: int = 2000):
+    """PNG of the grains (outlines) and their contacts, coloured and sized by Kn x rest overlap (N)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import EllipseCollection, LineCollection
+
+    from .io import save_figure
+
+    x0, y0, x1, y1 = p.box
+    aspect = (y1 - y0) / (x1 - x0)
+    width_in = 10.0
+    fig, ax = plt.subplots(figsize=(width_in, max(width_in * aspect, 2.5) + 0.8), layout="constrained")
+    d = 2e3 * p.radius                                  # mm
+    ax.add_collection(EllipseCollection(d, d, np.zeros(p.n), units="xy", offsets=p.xy * 1e3,
+                                        offset_transform=ax.transData, facecolors="0.93",
+                                        edgecolors="0.6", linewidths=0.3))
+    force = normal_stiffness * p.overlap
+    segs = p.xy[p.contacts] * 1e3                       # [M, 2, 2] mm
+    if len(segs):
+        fmax = float(force.max()) if force.max() > 0 else 1.0
+        lc = LineCollection(segs, array=force, cmap="viridis", norm=plt.Normalize(0, fmax),
+                            linewidths=0.3 + 2.2 * force / fmax if force.max() > 0 else 0.6)
+        ax.add_collection(lc)
+        fig.colorbar(lc, ax=ax, label="rest contact force Kn x overlap (N)", shrink=0.8)
+    ax.add_patch(matplotlib.patches.Rectangle((x0 * 1e3, y0 * 1e3), (x1 - x0) * 1e3, (y1 - y0) * 1e3,
+                                              fill=False, edgecolor="k", linewidth=1.0))
+    ax.set_xlim(x0 * 1e3 - 0.3, x1 * 1e3 + 0.3)
+    ax.set_ylim(y0 * 1e3 - 0.3, y1 * 1e3 + 0.3)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_title(title, fontsize=10)
+    dpi = min(150, max_px / width_in)
+    save_figure(fig, path, dpi=dpi)
+    plt.close(fig)
+    return Path(path)

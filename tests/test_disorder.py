@@ -1,0 +1,114 @@
+"""Disordered packings (taichigran.disorder): targets, equilibrium, determinism, cache, errors, verb."""
+import numpy as np
+import pytest
+
+from taichigran import disorder, packing as packing_mod, scene as scene_mod
+from taichigran.cli import main
+from taichigran.errors import UserError
+
+from conftest import make_scene
+
+D = 0.7e-3
+
+
+@pytest.fixture(autouse=True)
+def cache_in_tmp(tmp_path, monkeypatch):
+    monkeypatch.setenv("TAICHIGRAN_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.fixture(scope="module")
+def random_packing():
+    return disorder.generate("random", 8e-3, 8e-3, D, radius_spread=0.2, target_porosity=0.14, seed=3)
+
+
+def test_random_packing_hits_its_porosity_and_is_jammed(random_packing):
+    p, info = random_packing, random_packing.info
+    s = disorder.statistics(p, 3e9)
+    assert info["converged"] and info["target_porosity"] == 0.14
+    # the grains generated fill 1 - 0.14 of the box exactly; removing rattlers only adds porosity
+    assert 0.14 <= s["porosity"] < 0.14 + 0.02
+    d = 2 * p.radius
+    assert d.mean() == pytest.approx(D, rel=0.02)
+    assert 0.2 * 0.8 < (d.max() - d.min()) / 2 / d.mean() <= 0.2 * 1.01          # +- 20 % spread
+    # jammed frictionless disks: isostatic, at least 2 constraints per grain (contacts + wall contacts)
+    constraints = len(p.contacts) + int(disorder.wall_contacts(p).sum())
+    assert constraints >= 2 * p.n
+    assert 3.8 < s["mean_coordination"] < 6.0
+    assert s["rattlers_left"] == 0
+    assert np.all(p.overlap > 0) and s["mean_overlap_over_diameter"] < 0.03
+
+
+def test_random_packing_is_in_equilibrium(random_packing):
+    # recomputed here in NumPy from the final overlaps, independently of the Taichi relaxation
+    assert disorder.residual_force(random_packing) < 1e-5
+    assert random_packing.info["residual_force_relative"] < 1e-5
+
+
+def test_same_seed_same_packing_other_seed_another(random_packing):
+    again = disorder.generate("random", 8e-3, 8e-3, D, radius_spread=0.2, target_porosity=0.14, seed=3)
+    np.testing.assert_array_equal(again.xy, random_packing.xy)
+    np.testing.assert_array_equal(again.contacts, random_packing.contacts)
+    other = disorder.generate("random", 8e-3, 8e-3, D, radius_spread=0.2, target_porosity=0.14, seed=4)
+    assert other.n != random_packing.n or not np.array_equal(other.xy, random_packing.xy)
+
+
+def test_jittered_lattice_loses_contacts_to_its_size_disorder():
+    p = disorder.generate("jittered", 6e-3, 6e-3, D, radius_spread=0.03, seed=1)
+    lattice = packing_mod.hexagonal(6e-3, 6e-3, D)
+    s = disorder.statistics(p, 3e9)
+    assert p.info["converged"] and disorder.residual_force(p) < 1e-5
+    assert p.info["target_porosity"] == pytest.approx(disorder.statistics(lattice)["porosity"])
+    assert s["mean_coordination"] < disorder.statistics(lattice)["mean_coordination"]
+    assert s["mean_coordination"] > 3.5
+    assert np.max(np.linalg.norm(p.xy - lattice.xy[:p.n], axis=1)) < D or p.n < lattice.n
+
+
+def test_scene_builds_cached_packing_and_runs(tmp_path):
+    scene = make_scene(packing={"kind": "random", "width": 6e-3, "height": 6e-3, "radius_spread": 0.2,
+                                "target_porosity": 0.14},
+                       material={"contact_law": "contact"},
+                       source={"position": [3e-3, 3e-3]}, receivers=[{"position": [5e-3, 3e-3]}],
+                       run={"duration": 5e-6})
+    first = packing_mod.build(scene.packing, D)
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1 and not first.info.get("cached")
+    second = packing_mod.build(scene.packing, D)
+    assert second.info["cached"]
+    np.testing.assert_array_equal(first.xy, second.xy)
+    np.testing.assert_array_equal(first.overlap, second.overlap)
+    from taichigran.run import simulate
+    sim = simulate(scene)
+    assert sim.summary["energy"]["balance_error_relative"] < 1e-9
+    assert sim.model.n == first.n
+
+
+@pytest.mark.parametrize("packing, material, needle", [
+    ({"kind": "hexagonal", "radius_spread": 0.1}, {}, "radius_spread"),
+    ({"kind": "random", "radius_spread": 0.7}, {}, "radius_spread"),
+    ({"kind": "random", "target_porosity": 0.8}, {}, "target_porosity"),
+    ({"kind": "random", "vacancy_fraction": 0.1}, {"contact_law": "contact"}, "vacancy_fraction"),
+    ({"kind": "poisson"}, {}, "kind"),
+])
+def test_bad_packing_keys_fail_in_one_line(packing, material, needle):
+    with pytest.raises(UserError) as err:
+        make_scene(packing=packing, material=material)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_packing_too_loose_to_jam_is_a_user_error():
+    with pytest.raises(UserError, match="does not jam") as err:
+        disorder.generate("random", 5e-3, 5e-3, D, radius_spread=0.2, target_porosity=0.3, seed=1)
+    assert "\n" not in str(err.value)
+
+
+def test_packing_verb_draws_and_prints(tmp_path, capsys):
+    scene_file = tmp_path / "p.toml"
+    scene_file.write_text('[packing]\nkind = "random"\nwidth = 5e-3\nheight = 4e-3\nradius_spread = 0.2\n'
+                          'target_porosity = 0.14\n[source]\nposition = [2.5e-3, 2e-3]\n')
+    png = tmp_path / "p.png"
+    assert main(["packing", str(scene_file), "--out", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "porosity" in out and "rattlers removed" in out and "mean coordination" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a bad override: one line, exit status 2
+    assert main(["packing", str(scene_file), "--set", "packing.radius_spread=2"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

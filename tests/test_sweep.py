@@ -1,0 +1,119 @@
+"""Sweeps (taichigran.sweep): bad files fail in one line, resuming skips finished points, the local
+process pool and a local Dask cluster give the same table."""
+import json
+
+import pytest
+
+from taichigran import sweep as sweep_mod
+from taichigran.cli import main
+from taichigran.errors import UserError
+
+SCENE = """
+name = "tiny"
+[packing]
+kind = "hexagonal"
+width = 7.0e-3
+height = 7.0e-3
+seed = 1
+[boundary]
+kind = "absorbing"
+[source]
+frequency = 400e3
+position = [3.5e-3, 3.5e-3]
+[[receivers]]
+name = "ring 2 mm"
+ring = { center = [3.5e-3, 3.5e-3], radius = 2.0e-3, count = 4 }
+[run]
+duration = 12e-6
+[output]
+frame_interval = 0.0
+[fit]
+sensitivity = false
+"""
+
+
+def write_sweep(tmp_path, grid='"packing.vacancy_fraction" = [0.0, 0.1]', extra="", out="out"):
+    (tmp_path / "tiny.toml").write_text(SCENE)
+    path = tmp_path / "s.toml"
+    path.write_text(f'scene = "tiny.toml"\nout = "{tmp_path / out}"\n{extra}\n[grid]\n{grid}\n')
+    return path
+
+
+@pytest.fixture(autouse=True)
+def cache_in_tmp(tmp_path, monkeypatch):
+    monkeypatch.setenv("TAICHIGRAN_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.mark.parametrize("grid, extra, needle", [
+    ('"packing.nonsense" = [1, 2]', "", "nonsense"),            # unknown scene key
+    ('"packing.vacancy_fraction" = []', "", "empty list"),
+    ('"packing.vacancy_fraction" = 0.1', "", "must be a list"),
+    ('"packing.vacancy_fraction" = [0.1, 0.1]', "", "repeated"),
+    ('"packing.vacancy_fraction" = [0.1, 2.0]', "", "vacancy_fraction"),  # a value the scene refuses
+    ('"nowhere.key" = [1]', "", "TABLE.KEY"),
+    ('"packing.seed" = [1]', "workers = 3", "unknown key"),
+])
+def test_bad_sweep_files_fail_in_one_line(tmp_path, grid, extra, needle):
+    path = write_sweep(tmp_path, grid, extra)
+    with pytest.raises(UserError) as err:
+        sweep_mod.load(path)
+    assert needle in str(err.value) and "\n" not in str(err.value) and str(path) in str(err.value)
+
+
+def test_bad_sweep_file_through_the_cli(tmp_path, capsys):
+    path = write_sweep(tmp_path, '"packing.vacancy_fraction" = []')
+    assert main(["sweep", str(path)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_nested_grid_tables_are_dotted_keys(tmp_path):
+    path = write_sweep(tmp_path, "[grid.packing]\nvacancy_fraction = [0.0, 0.1]\nseed = [1, 2]")
+    s = sweep_mod.load(path)
+    assert [k for k, _ in s.grid] == ["packing.vacancy_fraction", "packing.seed"]
+    assert len(s.points()) == 4
+
+
+def _mtimes(out):
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "points").glob("*/summary.json")}
+
+
+def test_sweep_resumes_without_rerunning_finished_points(tmp_path):
+    path = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    first = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert first["ran"] == 2 and first["skipped"] == 0
+    table = json.loads((out / "table.json").read_text())
+    assert {r["packing.vacancy_fraction"] for r in table["rows"]} == {0.0, 0.1}
+    assert all(r["status"] == "done" for r in table["rows"])
+    assert (out / "table.csv").read_text().startswith("point,packing.vacancy_fraction")
+    before = _mtimes(out)
+
+    again = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert again["ran"] == 0 and again["skipped"] == 2 and _mtimes(out) == before
+    assert again["rows"] == first["rows"]
+
+    # an interrupted point: its fit missing (only the fit is redone), another point gone entirely
+    labels = sorted(before)
+    (out / "points" / labels[0] / "fit.json").unlink()
+    for f in (out / "points" / labels[1]).iterdir():
+        f.unlink()
+    third = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert third["ran"] == 2 and third["skipped"] == 0
+    after = _mtimes(out)
+    assert after[labels[0]] == before[labels[0]]          # not simulated again
+    assert after[labels[1]] != before[labels[1]]
+    assert third["rows"] == first["rows"]
+
+
+def test_process_pool_and_dask_give_the_same_table(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    grid = '"packing.vacancy_fraction" = [0.0, 0.1]'
+    local = sweep_mod.run_sweep(write_sweep(tmp_path, grid, out="local"), workers=2, progress=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        dask = sweep_mod.run_sweep(write_sweep(tmp_path, grid, out="dask"),
+                                   scheduler=cluster.scheduler_address, progress=False)
+    assert local["ran"] == dask["ran"] == 2
+    strip = lambda rows: [{k: v for k, v in r.items()} for r in rows]
+    assert strip(local["rows"]) == strip(dask["rows"])
+    assert any(r["mean_free_path"] is not None or r["group"] is not None for r in local["rows"])
