@@ -580,8 +580,12 @@ def _plot(path, t, dt, frequency, cfg, fits_for_plot, models, primary):
         xs += 1
         labels.append("")
     if vals:
+        from matplotlib.ticker import FormatStrFormatter
         ax.set_yscale("log")
         ax.set_ylim(min(vals) / 3, max(vals) * 3)
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+        ax.tick_params(axis="y", which="minor", labelsize=7)
     for x, c in misses:   # no result: a cross on the bottom axis
         ax.plot([x], [0.03], marker="x", color=c, ms=9, transform=ax.get_xaxis_transform())
     if labels:
