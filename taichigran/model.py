@@ -160,6 +160,10 @@ def merge(models: list) -> Model:
 
 
 def build(scene, packing: Packing) -> Model:
+    if scene.boundary.kind == "layer":     # grains added outside the region (taichigran.layer)
+        from . import layer as layer_mod
+        layer_ext = layer_mod.extend(packing, scene.boundary.layer_grains, scene.material.diameter)
+        packing = layer_ext.packing
     mat, n = scene.material, packing.n
     thickness = mat.thickness
     radius = packing.radius
@@ -218,6 +222,9 @@ def build(scene, packing: Packing) -> Model:
             damping[outer, ax] += c_n
             damping[outer, 1 - ax] += c_t
             boundary[outer] = 1
+    elif kind == "layer":                  # graded mass-proportional damping, matched dashpot at its end
+        damping, boundary, c_n = layer_mod.damping(layer_ext, mass, mat.normal_stiffness,
+                                                   scene.boundary.layer_damping, scene.boundary.layer_power)
 
     source_id = packing.nearest(scene.source.position)
     receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)

@@ -24,7 +24,7 @@ except ModuleNotFoundError:  # Python 3.10
 from .errors import UserError
 
 PACKING_KINDS = ("hexagonal", "jittered", "random")   # jittered, random: taichigran.disorder
-BOUNDARY_KINDS = ("rigid", "absorbing", "free")
+BOUNDARY_KINDS = ("rigid", "absorbing", "layer", "free")
 DASHPOTS = ("matched", "eq11")
 CONTACT_LAWS = ("bonded", "contact")
 WAVELETS = ("ricker",)
@@ -60,9 +60,14 @@ class Packing:
 class Boundary:
     """rigid: walls (grain-wall springs of stiffness Kn) at the packing's outer edges.
     absorbing: the impedance-matched dashpot of Eq. 11 on the outermost grains.
+    layer: a graded damping layer of `layer_grains` grains added outside width x height
+    (taichigran.layer): gamma = layer_damping sqrt(Kn/m) (d/L)^layer_power, then the matched dashpot.
     free: nothing."""
     kind: str = "rigid"
     dashpot: str = "matched"           # matched: c = sqrt(Kn m) with the disk mass; eq11: as printed
+    layer_grains: int | None = None    # layer only; default from the source frequency (layer.py)
+    layer_damping: float | None = None  # layer only: gamma_max / sqrt(Kn / m); default layer.py
+    layer_power: float = 2.0           # layer only: ramp exponent p
 
 
 @dataclass(frozen=True)
@@ -301,7 +306,19 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     t = _Table(raw.get("boundary", {}), where, "boundary", tuple(f.name for f in dataclasses.fields(Boundary)))
     d = Boundary()
     boundary = Boundary(kind=t.choice("kind", d.kind, BOUNDARY_KINDS),
-                        dashpot=t.choice("dashpot", d.dashpot, DASHPOTS))
+                        dashpot=t.choice("dashpot", d.dashpot, DASHPOTS),
+                        layer_grains=t.integer("layer_grains", d.layer_grains, minimum=1),
+                        layer_damping=t.number("layer_damping", d.layer_damping, nonnegative=True),
+                        layer_power=t.number("layer_power", d.layer_power, positive=True))
+    if boundary.kind != "layer":
+        for key in ("layer_grains", "layer_damping", "layer_power"):
+            if key in t.raw:
+                t.fail(key, f"applies to kind = \"layer\" only (kind is {boundary.kind!r})")
+    elif packing.kind != "hexagonal":
+        t.fail("kind", f'"layer" continues a triangular lattice: needs [packing] kind = "hexagonal", '
+                       f"got {packing.kind!r}")
+    elif boundary.layer_grains is not None and boundary.layer_grains > 400:
+        t.fail("layer_grains", f"must be <= 400, got {boundary.layer_grains}")
 
     t = _Table(raw.get("source", {}), where, "source", tuple(f.name for f in dataclasses.fields(Source)))
     d = Source()
@@ -317,6 +334,10 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     if source.delay is None:
         source = dataclasses.replace(source, delay=1.2 / source.frequency)
     _inside(t, "position", source.position, packing)
+    if boundary.kind == "layer":               # layer defaults depend on the source frequency
+        from .layer import resolve
+        grains, damping, _ = resolve(boundary, source.frequency, material)
+        boundary = dataclasses.replace(boundary, layer_grains=grains, layer_damping=damping)
 
     receivers = _receivers(raw.get("receivers", []), where, packing, source)
 

@@ -1,0 +1,134 @@
+"""The graded damping layer: geometry (the modelled region is untouched), the exact energy budget with
+the layer, and stability of the damping for any coefficient (the naive explicit form is not)."""
+import math
+
+import numpy as np
+import pytest
+
+from taichigran import layer, model as model_mod, packing as packing_mod
+from taichigran.errors import UserError
+from taichigran.run import simulate
+
+from conftest import make_scene
+
+D = 0.70e-3
+ROW = math.sqrt(3) / 2 * D
+
+
+def test_layer_leaves_the_region_where_it_was():
+    scene = make_scene(boundary={"kind": "layer", "layer_grains": 5})
+    p = packing_mod.build(scene.packing, D)
+    m = model_mod.build(scene, p)
+    q = m.packing
+    n0 = p.n
+    assert np.array_equal(q.xy[:n0], p.xy)                       # same index, same position
+    old = {tuple(c) for c in p.contacts}
+    new = {tuple(c) for c in q.contacts if c[0] < n0 and c[1] < n0}
+    assert new == old                                            # and the same contacts among them
+    # every added grain is centred outside the region's box or on its edge (rows that end half a
+    # spacing short of the box are completed by the layer's first grain), on the continued lattice
+    x0, y0, x1, y1 = p.box
+    xy, eps = q.xy[n0:], 1e-12
+    outside = (xy[:, 0] <= x0 + eps) | (xy[:, 0] >= x1 - eps) | (xy[:, 1] < y0) | (xy[:, 1] > y1)
+    assert outside.all()
+    assert np.min(np.linalg.norm(q.xy[n0:, None] - p.xy[None], axis=2)) > D * (1 - 1e-9)
+    assert np.allclose(q.box, (x0 - 5 * D, y0 - 5 * ROW, x1 + 5 * D, y1 + 5 * ROW), atol=1e-9)
+    assert np.all(q.coordination()[n0:] <= 6)
+    # damping: zero in the region, growing with depth, the end dashpot on the last ring
+    assert np.all(m.damping[:n0] == 0) and np.all(m.boundary[:n0] == 0)
+    assert np.all(m.damping[n0:] > 0) and np.all(m.boundary[n0:] == 1)
+
+
+def test_region_edge_grains_keep_their_neighbours_and_gain_the_layer():
+    scene = make_scene(boundary={"kind": "layer", "layer_grains": 3})
+    p = packing_mod.build(scene.packing, D)
+    q = model_mod.build(scene, p).packing
+    assert np.all(q.coordination()[: p.n] == 6)                  # the region is now surrounded
+
+
+def test_layer_damping_ramp():
+    p = packing_mod.hexagonal(10 * D + D / 2 + 1e-9, D + ROW + 1e-9, D)
+    ext = layer.extend(p, 10, D, sides=("left",))
+    mass = np.full(ext.packing.n, 1.0e-3)
+    damp, flags, c_n = layer.damping(ext, mass, 3e9, gamma_max=0.45, power=2.0)
+    x = ext.packing.xy[:, 0]
+    layer_grains = np.arange(ext.packing.n) >= ext.n_region
+    g = math.sqrt(3e9 / 1e-3) * 0.45
+    d = (ext.inner[0] - x[layer_grains]) / D
+    inner = d < 10 - 0.6                                          # all but the outermost grains
+    assert np.allclose(damp[layer_grains][inner, 1], g * 1e-3 * (d[inner] / 10) ** 2)
+    outer = ext.packing.edge_gaps()[:, 0] <= D / 2 * 1.001
+    assert np.allclose(damp[outer, 0] - damp[outer, 1], c_n * (1 - 1 / math.sqrt(3)))
+
+
+def test_layer_energy_budget_closes_and_it_absorbs():
+    sim = simulate(make_scene(boundary={"kind": "layer", "layer_grains": 6}, run={"duration": 30e-6}))
+    e = sim.result.energy
+    err = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
+    assert np.max(np.abs(err)) / np.max(e["source_work"]) < 1e-9
+    assert e["absorbed"][-1] > 0.8 * e["source_work"][-1]
+    assert sim.summary["layer_grains_added"] == sim.model.n - packing_mod.build(sim.scene.packing, D).n
+    assert "graded damping layer of 6 grains" in sim.summary["boundary_model"]
+
+
+def naive_and_semi_implicit(c_dt_over_m, steps=200):
+    """Free damped oscillator m x'' = -k x - c x', omega dt = 0.5: (naive explicit, semi-implicit)
+    amplitude after `steps` steps, from x = 1 at rest."""
+    m, k, dt = 1.0, 1.0, 0.5
+    c = c_dt_over_m * m / dt
+    out = []
+    for scheme in ("naive", "semi"):
+        x, v = 1.0, 0.0
+        for _ in range(steps):
+            f = -k * x
+            if scheme == "naive":                    # v += dt (F - c v) / m
+                v = v + dt * (f - c * v) / m
+            else:                                    # the solver's: c at the mid-step velocity
+                a = c * dt / (2 * m)
+                v = ((1 - a) * v + dt * f / m) / (1 + a)
+            x = x + dt * v
+        out.append(abs(x) + abs(v))
+    return out
+
+
+@pytest.mark.parametrize("c_dt_over_m", [0.5, 1.8, 1.95, 2.1, 5.0, 50.0, 5000.0])
+def test_naive_damping_blows_up_where_ours_holds(c_dt_over_m):
+    """The naive update's amplification matrix has roots z^2 - (2 - b - h^2) z + (1 - b), b = c dt/m,
+    h = omega dt: unstable for b > 2 - h^2 / 2 (1.875 here). Ours has no limit."""
+    naive, semi = naive_and_semi_implicit(c_dt_over_m)
+    assert semi < 1.0                                # bounded (and decaying) for any c
+    if c_dt_over_m > 2 - 0.5 ** 2 / 2:
+        assert not naive < 1e3                       # grows without bound (or overflows)
+    else:
+        assert naive < 1.0
+
+
+def test_solver_holds_with_an_absurdly_strong_layer():
+    """gamma dt = 400 (naive explicit limit: 2): stable, and the budget still closes."""
+    sim = simulate(make_scene(boundary={"kind": "layer", "layer_grains": 4, "layer_damping": 1e3},
+                              run={"duration": 15e-6}))
+    m = sim.model
+    assert np.max(m.damping[:, 0] / m.mass) * sim.result.dt > 100
+    e = sim.result.energy
+    err = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
+    assert np.all(np.isfinite(e["kinetic"]))
+    assert np.max(np.abs(err)) / np.max(e["source_work"]) < 1e-9
+
+
+def test_default_layer_follows_the_source_frequency():
+    a = make_scene(boundary={"kind": "layer"}).boundary
+    b = make_scene(boundary={"kind": "layer"}, source={"frequency": 200e3}).boundary
+    assert a.layer_grains >= layer.MIN_GRAINS and b.layer_grains >= 1.9 * a.layer_grains
+    assert a.layer_damping == pytest.approx(2 * b.layer_damping)
+
+
+@pytest.mark.parametrize("boundary, packing, match", [
+    ({"kind": "rigid", "layer_grains": 4}, {}, "applies to kind = \"layer\" only"),
+    ({"kind": "layer", "layer_grains": 0}, {}, "layer_grains: must be >= 1"),
+    ({"kind": "layer", "layer_damping": -1.0}, {}, "layer_damping: must be >= 0"),
+    ({"kind": "layer", "layer_power": 0}, {}, "layer_power: must be > 0"),
+    ({"kind": "layer"}, {"kind": "random"}, "needs \\[packing\\] kind = \"hexagonal\""),
+])
+def test_layer_scene_errors(boundary, packing, match):
+    with pytest.raises(UserError, match=match):
+        make_scene(boundary=boundary, packing=packing)
