@@ -86,7 +86,7 @@ def statistics(p: Packing, normal_stiffness: float | None = None) -> dict:
     out = {
         "grains": int(p.n),
         "contacts": int(len(p.contacts)),
-        "porosity": float(1 - np.sum(np.pi * p.radius ** 2) / area),
+        "porosity": disorder_porosity(p),
         "mean_coordination": float(2 * len(p.contacts) / max(p.n, 1)),
         "mean_coordination_with_walls": float(np.mean(total)) if p.n else 0.0,
         "rattlers_left": int(np.count_nonzero(total < 2)),
@@ -107,8 +107,8 @@ def statistics(p: Packing, normal_stiffness: float | None = None) -> dict:
 def residual_force(p: Packing) -> float:
     """Largest net force on a grain from its rest overlaps (grains and walls), over the mean contact
     force (dimensionless; 0 for a lattice, whose rest state carries no force)."""
-    if not len(p.contacts) or not np.any(p.overlap > 0):
-        return 0.0
+    if not len(p.contacts) or np.mean(p.overlap) < 1e-9 * np.mean(p.radius):
+        return 0.0                         # no rest forces (a lattice touching at zero overlap)
     i, j = p.contacts.T
     dxy = p.xy[j] - p.xy[i]
     n = dxy / np.linalg.norm(dxy, axis=1)[:, None]
@@ -120,6 +120,11 @@ def residual_force(p: Packing) -> float:
     f[:, 0] += wall_ov[:, 0] - wall_ov[:, 2]
     f[:, 1] += wall_ov[:, 1] - wall_ov[:, 3]
     return float(np.max(np.linalg.norm(f, axis=1)) / np.mean(p.overlap))
+
+
+def disorder_porosity(p: Packing) -> float:
+    x0, y0, x1, y1 = p.box
+    return float(1 - np.sum(np.pi * p.radius ** 2) / ((x1 - x0) * (y1 - y0)))
 
 
 def format_statistics(s: dict) -> str:
@@ -139,6 +144,9 @@ def format_statistics(s: dict) -> str:
                      f"{g['vacancies_removed']} vacancies, FIRE {g['steps']} steps, "
                      f"{'converged' if g['converged'] else 'NOT converged'}, {g['wall_time']:.2f} s"
                      + (" (cached)" if g.get("cached") else ""))
+        if g["vacancies_removed"]:
+            lines.append("  vacancies after relaxation unbalance the rest forces: a working point for the "
+                         "bonded law only (the scene parser refuses them with the contact law)")
     return "\n".join(lines)
 
 
@@ -210,6 +218,18 @@ def generate(kind: str, width: float, height: float, diameter: float, radius_spr
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)
     R = diameter / 2
+    if kind == "jittered" and radius_spread == 0 and target_porosity is None:
+        lattice = hexagonal(width, height, diameter, vacancy_fraction, seed)   # nothing to relax
+        return DisorderedPacking(xy=lattice.xy, radius=lattice.radius, contacts=lattice.contacts,
+                                 overlap=lattice.overlap, box=lattice.box, info={
+                                     "kind": kind, "seed": seed, "radius_spread": 0.0,
+                                     "target_porosity": float(disorder_porosity(lattice)),
+                                     "vacancy_fraction": vacancy_fraction, "grains_generated": lattice.n,
+                                     "rattlers_removed": 0, "vacancies_removed": 0, "steps": 0,
+                                     "converged": True, "residual_force_relative": 0.0,
+                                     "wall_time": time.perf_counter() - t_start,
+                                     "generator_version": GENERATOR_VERSION, "arch": arch,
+                                     "note": "radius_spread = 0: the triangular lattice itself"})
     if kind == "jittered":
         lattice = hexagonal(width, height, diameter)
         box = lattice.box
