@@ -37,21 +37,27 @@ def envelope(velocity: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(np.abs(a) ** 2, axis=-1))
 
 
-def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_max: float | None = None) -> float:
-    """Arrival time (s) of the band-passed direct wave: the first envelope peak before t_max that
-    reaches half the largest, refined by a parabola through the three samples around it."""
+def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_min: float = 0.0,
+         t_max: float | None = None) -> float | None:
+    """Arrival time (s) of the band-passed direct wave: the first envelope peak in [t_min, t_max]
+    that reaches half the largest there, refined by a parabola through the three samples around it.
+    None where the envelope only rises through the window (no direct wave stands out: in a strongly
+    scattering packing the coherent wave has died out and the diffuse peak comes later)."""
     env = envelope(band_pass(t, velocity, frequency))
-    last = len(t) if t_max is None else int(np.searchsorted(t, t_max))
-    env = env[: max(min(last, len(t)), 3)]
-    peaks = np.nonzero((env[1:-1] >= env[:-2]) & (env[1:-1] > env[2:]))[0] + 1
-    peaks = peaks[env[peaks] >= 0.5 * env.max()]
-    k = int(peaks[0]) if len(peaks) else int(np.argmax(env))
-    if 0 < k < len(env) - 1:
-        y0, y1, y2 = env[k - 1], env[k], env[k + 1]
-        den = y0 - 2 * y1 + y2
-        shift = 0.5 * (y0 - y2) / den if den != 0 else 0.0
-        return float(t[k] + np.clip(shift, -1, 1) * (t[1] - t[0]))
-    return float(t[k])
+    first = int(np.searchsorted(t, t_min))
+    last = len(t) if t_max is None else min(int(np.searchsorted(t, t_max)), len(t))
+    if last - first < 3:
+        return None
+    seg = env[first:last]
+    peaks = np.nonzero((seg[1:-1] >= seg[:-2]) & (seg[1:-1] > seg[2:]))[0] + 1
+    peaks = peaks[seg[peaks] >= 0.5 * seg.max()]
+    if not len(peaks):
+        return None
+    k = first + int(peaks[0])
+    y0, y1, y2 = env[k - 1], env[k], env[k + 1]
+    den = y0 - 2 * y1 + y2
+    shift = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+    return float(t[k] + np.clip(shift, -1, 1) * (t[1] - t[0]))
 
 
 def lag(t: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -75,11 +81,12 @@ def first_reflection_distance(source, receiver, box) -> float:
     return min(math.dist(im, receiver) for im in images)
 
 
-def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, *, box=None,
-            v_max=None) -> dict:
+def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, eq10, *,
+            box=None) -> dict:
     """Measured P and S group speeds (m/s, or None) from traces [n, nt, 2] at `frequency` (Hz).
-    With rigid walls (`box`), only the part of each trace before the first reflection (at the
-    fastest speed `v_max`, less one source period) is searched for the direct wave."""
+    `eq10` = (vP, vS) of Eq. 10, the fastest each wave can travel in the lattice: a direct wave at
+    distance d is looked for between delay + d / v and delay + 2 d / v, and with rigid walls
+    (`box`) before the first reflection can arrive at vP."""
     source_xy = np.asarray(source_xy, float)
     rel = np.asarray(receiver_xy, float) - source_xy
     dist = np.linalg.norm(rel, axis=1)
@@ -87,39 +94,45 @@ def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, *,
     cos = np.abs(rel @ axis) / np.maximum(dist, 1e-300)
     out = {"method": f"first envelope peak of the traces band-passed at {frequency:g} Hz "
                      f"(Gaussian, sd {BANDWIDTH:g} f): the group velocity there", "picks": []}
-    for wave, chosen in (("vp", cos >= math.cos(math.radians(22.5))),
-                         ("vs", cos <= math.sin(math.radians(22.5)))):
+    for wave, v_fast, chosen in (("vp", eq10[0], cos >= math.cos(math.radians(22.5))),
+                                 ("vs", eq10[1], cos <= math.sin(math.radians(22.5)))):
         idx = np.nonzero(chosen & (dist > 0))[0]
+        picks = []
+        for i in idx:
+            t_max = delay + 2 * dist[i] / v_fast
+            if box is not None:
+                t_max = min(t_max, delay + first_reflection_distance(source_xy, receiver_xy[i], box) / eq10[0])
+            picks.append(pick(t, velocity[i], frequency, delay + dist[i] / v_fast - 0.5 / frequency, t_max))
+        _xcorr(out, wave, t, velocity, idx, rel, dist)
+        found = np.array([p is not None for p in picks], bool)
+        idx = idx[found]
+        picks = np.array([p for p in picks if p is not None])
         if len(idx) == 0:
             out[wave] = None
             continue
-        picks = []
-        for i in idx:
-            t_max = None
-            if box is not None and v_max:
-                t_max = delay + first_reflection_distance(source_xy, receiver_xy[i], box) / v_max
-            picks.append(pick(t, velocity[i], frequency, t_max))
-        picks = np.array(picks)
         d = dist[idx]
-        speeds = d / np.maximum(picks - delay, 1e-300)
+        speeds = d / (picks - delay)
         out[wave] = float(np.mean(speeds))
         if np.ptp(d) > 0.1 * d.max():          # two or more distances: the slope needs no delay
             slope = np.polyfit(d, picks, 1)[0]
             out[f"{wave}_slope"] = float(1 / slope) if slope > 0 else None
-        # receivers on one ray from the source: the lag of the far trace behind the near one,
-        # along the ray (P) or across it (S), measures the speed without any pick (phase-like)
-        pairs = []
-        for a in idx:
-            for b in idx:
-                ua, ub = rel[a] / dist[a], rel[b] / dist[b]
-                if dist[b] > 1.5 * dist[a] and ua @ ub > math.cos(math.radians(3)):
-                    comp = ua if wave == "vp" else np.array([-ua[1], ua[0]])
-                    tau = lag(t, velocity[a] @ comp, velocity[b] @ comp)
-                    if tau > 0:
-                        pairs.append((dist[b] - dist[a]) / tau)
-        if pairs:
-            out[f"{wave}_xcorr"] = float(np.mean(pairs))
         out["picks"] += [{"receiver": int(i), "wave": wave[1].upper(), "distance": float(di),
                           "t_arrival": float(ti), "speed": float(vi)}
                          for i, di, ti, vi in zip(idx, d, picks, speeds)]
     return out
+
+
+def _xcorr(out: dict, wave: str, t, velocity, idx, rel, dist):
+    """Receivers on one ray from the source: the lag of the far trace behind the near one, along
+    the ray (P) or across it (S), measures the speed without any pick (a phase-like speed)."""
+    pairs = []
+    for a in idx:
+        for b in idx:
+            ua, ub = rel[a] / dist[a], rel[b] / dist[b]
+            if dist[b] > 1.5 * dist[a] and ua @ ub > math.cos(math.radians(3)):
+                comp = ua if wave == "vp" else np.array([-ua[1], ua[0]])
+                tau = lag(t, velocity[a] @ comp, velocity[b] @ comp)
+                if tau > 0:
+                    pairs.append((dist[b] - dist[a]) / tau)
+    if pairs:
+        out[f"{wave}_xcorr"] = float(np.mean(pairs))

@@ -71,17 +71,28 @@ def taichi_throughput(model, scene, *, precision, threads, arch="cpu", K=8, seco
 
     per_launch = max(1e-6, model.n * K / 1.5e8)          # rough guess to size the blocks
     launches = max(2, int(seconds / 3 / per_launch))
-    steps = K * (3 * launches + 2)
+    steps = K * (3 * launches + 3)
+    serial = threads == 1 and arch == "cpu"              # as run.simulate does on one thread
     solver = Solver(model, scene.source, dt=5e-8, steps=steps, precision=precision, arch=arch,
-                    steps_per_launch=K, threads=threads)
-    solver._advance(0)
-    ti.sync()
-    rates, n = [], K
-    for _ in range(3):
-        t0 = time.perf_counter()
+                    steps_per_launch=K, threads=threads, serial=serial)
+
+    def advance(n):
+        if serial:
+            solver._advance_serial(n, K * launches)
+            return n + K * launches
         for _ in range(launches):
             solver._advance(n)
             n += K
+        return n
+
+    solver._advance(0)
+    if serial:
+        solver._advance_serial(K, K)
+    ti.sync()
+    rates, n = [], 2 * K
+    for _ in range(3):
+        t0 = time.perf_counter()
+        n = advance(n)
         ti.sync()
         rates.append(model.n * K * launches / (time.perf_counter() - t0))
     return float(np.median(rates))

@@ -139,7 +139,7 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None,
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
                     arch=scene.run.arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
-                    dt_critical=dt_crit)
+                    dt_critical=dt_crit, serial=scene.run.arch == "cpu" and threads == 1)
     view = None
     if show:                               # after the solver: it (re)initialises Taichi
         from .live import LiveView
@@ -225,7 +225,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     rec_xy = packing.xy[model.receiver_ids[first]]
     src_xy = packing.xy[model.source_id]
     measured = arrivals.measure(result.t, result.traces[first], rec_xy, src_xy, src.direction, src.delay,
-                                src.frequency, v_max=vp,
+                                src.frequency, (vp, vs),
                                 box=packing.box if scene.boundary.kind == "rigid" else None)
     e = result.energy
     budget = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]

@@ -72,13 +72,14 @@ class Solver:
 
     def __init__(self, model, source, *, dt: float, steps: int, precision: str = "f64",
                  arch: str = "cpu", steps_per_launch: int = 8, threads: "int | None" = None,
-                 dt_critical: "float | None" = None):
+                 dt_critical: "float | None" = None, serial: bool = False):
         import taichi as ti
 
         t0 = time.perf_counter()
         self.arch = init_taichi(arch, precision, threads)
         self.model, self.source, self.dt, self.steps = model, source, dt, steps
         self.dt_critical = dt_critical
+        self.serial = serial           # all steps between two stops in one single-threaded launch
         self.precision, self.threads = precision, threads
         self.K = steps_per_launch
         real = ti.f32 if precision == "f32" else ti.f64
@@ -252,6 +253,15 @@ class Solver:
                 step_grain(n0, i)
 
         @ti.kernel
+        def advance_serial(n0: ti.i32, count: ti.i32):
+            """`count` steps in one launch on one thread: small models, where launching a parallel
+            task per step would cost more than the step itself (MEASURED.md)."""
+            ti.loop_config(serialize=True)
+            for k in range(count):
+                for i in range(n):
+                    step_grain(n0 + k, i)
+
+        @ti.kernel
         def energy(n_done: ti.i32):
             """K_{n-1/2} and P_{n-1/2} = -1/2 u_{n-1} . F(u_n) after n_done steps; max |u|."""
             kin[None] = 0.0
@@ -268,6 +278,7 @@ class Solver:
                 ti.atomic_max(acc[3], ti.cast(u[b, i].norm(), ti.f64))
 
         self._advance, self._advance1, self._energy = advance, advance1, energy
+        self._advance_serial = advance_serial
         self.setup_time = time.perf_counter() - t0
 
     def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None) -> Result:
@@ -297,6 +308,13 @@ class Solver:
             first_launch[name] = time.perf_counter() - t
 
         for stop in stops:
+            if self.serial and stop > n:
+                t = time.perf_counter()
+                self._advance_serial(n, stop - n)
+                if "advance_serial" not in first_launch:
+                    ti.sync()
+                    first_launch["advance_serial"] = time.perf_counter() - t
+                n = stop
             while stop - n >= K:
                 launch(self._advance, "advance", n)
                 n += K

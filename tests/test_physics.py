@@ -132,3 +132,14 @@ def test_matched_dashpot_absorbs_the_reflection():
     assert absorbed["matched"] > 0.75                             # measured 0.84
     assert absorbed["eq11"] < absorbed["matched"] - 0.25
     assert budget["matched"] > 0.5 and budget["eq11"] < 0.15      # measured 0.63 and 0.094
+
+
+def test_no_direct_wave_in_a_scattering_packing_gives_no_speed_rather_than_garbage():
+    """15 % vacancies at 400 kHz: the coherent wave dies within a few grains (mean free path about
+    one grain); what reaches 9 mm is diffuse. The pick reports nothing rather than a number."""
+    sim = simulate(make_scene(packing={"width": 30e-3, "height": 10.8e-3, "vacancy_fraction": 0.15},
+                              source={"position": [15e-3, 5.4e-3]},
+                              receivers=[{"position": [6e-3, 5.4e-3]}, {"position": [24e-3, 5.4e-3]}],
+                              run={"duration": 40e-6}))
+    vp, eq10 = sim.summary["measured"]["vp"], sim.summary["theory"]["vp_eq10"]
+    assert vp is None or 0.5 * eq10 < vp <= 1.05 * eq10
