@@ -173,8 +173,27 @@ def packing_task(task: dict) -> dict:
     return {"realisations": stats}
 
 
+def prebuild_task(task: dict) -> None:
+    """packing_task for the packing phase: a failure is left for the point to report."""
+    try:
+        packing_task(task)
+    except Exception:  # the point's own task reports it, with its label
+        pass
+
+
 def point_task(task: dict) -> dict:
-    """Run one point (unless finished), fit it, and return what the table needs."""
+    """Run one point (unless finished), fit it; a failure is returned, not raised, so that one bad
+    point does not stop the sweep."""
+    t0 = time.perf_counter()
+    try:
+        return _point(task)
+    except Exception as err:  # noqa: BLE001 - reported per point, the sweep goes on
+        msg = " ".join(f"{type(err).__name__}: {err}".split())
+        return {"label": task["label"], "status": "failed", "error": msg,
+                "wall_time": time.perf_counter() - t0}
+
+
+def _point(task: dict) -> dict:
     out = Path(task["out"])
     fit_on = task["fit"] and importlib.util.find_spec("taichigran.fitting") is not None
     summary_file, fit_file = out / "summary.json", out / "fit.json"
@@ -254,24 +273,26 @@ def run_sweep(sweep: Sweep | str | Path, *, workers: int | None = None, schedule
         if key not in seen:
             seen.add(key)
             pack_tasks.append(t)
-    ran = 0
+    ran, failed = 0, []
     if todo:
         results = _execute(pack_tasks, todo, scheduler=scheduler, workers=workers, n_proc=n_proc,
                            progress=progress, name=sweep.name)
-        ran = sum(r["status"] != "skipped" for r in results)
+        ran = sum(r["status"] in ("ran", "fitted") for r in results)
+        failed = sorted((r["label"], r["error"]) for r in results if r["status"] == "failed")
     table = collect(sweep, tasks)
     wall = time.perf_counter() - t0
-    notes = [fit_note] if fit_note else []
+    notes = ([fit_note] if fit_note else []) + [f"{label} failed: {err}" for label, err in failed]
     save_json(out / "table.json", {"name": sweep.name, "columns": table["columns"], "rows": table["rows"],
                                    "notes": notes, "units": "SI: m, Hz; mean free path l in m"})
     save_text(out / "table.csv", table["csv"])
     chart = None
     if any(r.get("mean_free_path") is not None for r in table["rows"]):
         chart = plot(sweep, table["rows"], out / "sweep.png")
-    _say(progress, f"{sweep.name}: {ran} points run, {skipped} skipped, {wall:.1f} s; wrote "
+    _say(progress, f"{sweep.name}: {ran} points run, {skipped} skipped, {len(failed)} failed, "
+                   f"{wall:.1f} s; wrote "
                    f"{out / 'table.csv'}" + (f" and {chart}" if chart else ""))
     return {"rows": table["rows"], "columns": table["columns"], "ran": ran, "skipped": skipped,
-            "wall_time": wall, "out": out, "notes": notes}
+            "failed": failed, "wall_time": wall, "out": out, "notes": notes}
 
 
 def _say(enabled, line):
@@ -286,14 +307,15 @@ def _execute(pack_tasks, tasks, *, scheduler, workers, n_proc, progress, name):
     def report(r):
         results.append(r)
         _say(progress, f"{name}: point {len(results)}/{total} {r['label']} {r['status']} "
-                       f"({r['wall_time']:.1f} s, {time.perf_counter() - t0:.0f} s in all)")
+                       f"({r['wall_time']:.1f} s, {time.perf_counter() - t0:.0f} s in all)"
+                       + (f": {r['error']}" if r.get("error") else ""))
 
     if scheduler is not None:
         from dask.distributed import Client, as_completed
 
         client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
         try:
-            for f in as_completed(client.map(packing_task, pack_tasks, pure=False)):
+            for f in as_completed(client.map(prebuild_task, pack_tasks, pure=False)):
                 f.result()
             for f in as_completed(client.map(point_task, tasks, pure=False)):
                 report(f.result())
@@ -303,7 +325,7 @@ def _execute(pack_tasks, tasks, *, scheduler, workers, n_proc, progress, name):
         return results
     if workers == 0:
         for t in pack_tasks:
-            packing_task(t)
+            prebuild_task(t)
         for t in tasks:
             report(point_task(t))
         return results
@@ -311,7 +333,7 @@ def _execute(pack_tasks, tasks, *, scheduler, workers, n_proc, progress, name):
     from concurrent.futures import ProcessPoolExecutor, as_completed as done
 
     with ProcessPoolExecutor(max_workers=n_proc, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for f in done([pool.submit(packing_task, t) for t in pack_tasks]):
+        for f in done([pool.submit(prebuild_task, t) for t in pack_tasks]):
             f.result()
         for f in done([pool.submit(point_task, t) for t in tasks]):
             report(f.result())
@@ -490,6 +512,9 @@ def _cli(args) -> int:
     result = run_sweep(sweep, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
     print(format_table(result))
     print(f"{sweep.name}: {result['ran']} points run, {result['skipped']} skipped, "
+          f"{len(result['failed'])} failed, "
           f"{result['wall_time']:.1f} s; wrote {sweep.out}/table.csv, table.json"
           + (", sweep.png" if (sweep.out / "sweep.png").is_file() else ""))
-    return 0
+    for label, err in result["failed"]:
+        print(f"taichigran: sweep point {label} failed: {err}", file=sys.stderr)
+    return 1 if result["failed"] else 0

@@ -117,3 +117,14 @@ def test_process_pool_and_dask_give_the_same_table(tmp_path):
     strip = lambda rows: [{k: v for k, v in r.items()} for r in rows]
     assert strip(local["rows"]) == strip(dask["rows"])
     assert any(r["mean_free_path"] is not None or r["group"] is not None for r in local["rows"])
+
+
+def test_a_failing_point_is_reported_and_the_others_go_on(tmp_path, capsys):
+    path = write_sweep(tmp_path, '"run.dt_safety" = [0.5, 1.3]')        # 1.3: unstable, stops
+    assert main(["sweep", str(path), "--workers", "0", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "001_dt_safety=1.3 failed" in err[0]
+    table = json.loads((tmp_path / "out" / "table.json").read_text())
+    status = {r["point"]: r["status"] for r in table["rows"]}
+    assert status == {"000_dt_safety=0.5": "done", "001_dt_safety=1.3": "missing"}
+    assert any("failed" in n for n in table["notes"])
