@@ -43,6 +43,7 @@ class Model:
     realisation: np.ndarray = None      # [N] which realisation each grain belongs to
     grains_per_realisation: int = 0
     lattice: bool = False               # slot s = lattice direction s x 60 degrees (normals known)
+    offsets: np.ndarray = None          # [R, 2] m, where each realisation was moved to (0 for r = 0)
 
     def __post_init__(self):
         if self.source_ids is None:
@@ -51,6 +52,8 @@ class Model:
             self.realisation = np.zeros(self.n, np.int64)
         if not self.grains_per_realisation:
             self.grains_per_realisation = self.n
+        if self.offsets is None:
+            self.offsets = np.zeros((1, 2))
 
     @property
     def n(self) -> int:
@@ -128,10 +131,11 @@ def merge(models: list) -> Model:
         return models[0]
     slots = max(m.neighbour.shape[1] for m in models)
     offsets = np.cumsum([0] + [m.n for m in models[:-1]])
-    shift, xy = 0.0, []
+    shift, xy, shifts = 0.0, [], []
     for m in models:
         x0, _, x1, _ = m.packing.box
         xy.append(m.packing.xy + [shift, 0.0])
+        shifts.append([shift, 0.0])
         shift += (x1 - x0) + 4 * float(m.radius.max()) * 2
 
     def pad(a, fill):
@@ -156,7 +160,8 @@ def merge(models: list) -> Model:
                  dashpot_coefficient=first.dashpot_coefficient,
                  source_ids=np.array([m.source_id + o for m, o in zip(models, offsets)], np.int64),
                  realisation=np.concatenate([np.full(m.n, r) for r, m in enumerate(models)]),
-                 grains_per_realisation=first.n, lattice=all(m.lattice for m in models))
+                 grains_per_realisation=first.n, lattice=all(m.lattice for m in models),
+                 offsets=np.array(shifts))
 
 
 def build(scene, packing: Packing) -> Model:

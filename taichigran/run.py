@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
 import math
 import platform
 import sys
@@ -67,6 +68,9 @@ def _cli(args) -> int:
     summary = run_scene(scene, out, render=not args.no_render, fit=not args.no_fit,
                         progress=not args.quiet, show=args.show)
     print(format_summary(summary, out))
+    if "fit" in summary["wall_time"]:
+        from .fitting import format_table
+        print(format_table(json.loads((out / "fit.json").read_text())))
     return 0
 
 
@@ -296,8 +300,9 @@ def _write(out: Path, scene, packing, model, result):
     src_of = model.source_ids[rec_real]
     rec_xy = packing.xy[model.receiver_ids].reshape(-1, 2)
     src_xy = packing.xy[model.source_id]
+    local_xy = rec_xy - model.offsets[rec_real]            # each realisation in its own frame
     save_npz(out / "traces.npz", t=result.t, velocity=result.traces,
-             receiver_xy=np.tile(asked, (reps, 1)), receiver_grain_xy=rec_xy,
+             receiver_xy=np.tile(asked, (reps, 1)), receiver_grain_xy=local_xy,
              receiver_ids=model.receiver_ids, receiver_group=np.tile(np.array(per, np.int64), reps),
              receiver_distance=np.linalg.norm(rec_xy - packing.xy[src_of], axis=1),
              realisation=rec_real, source_xy=src_xy, source_id=model.source_id,

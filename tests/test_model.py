@@ -87,3 +87,14 @@ def test_batched_realisations_match_separate_runs():
         assert np.allclose(tr[r], one[r].result.traces[0], rtol=0, atol=1e-12 * np.abs(tr).max())
     e = batched.result.energy
     assert e["source_work"][-1] == pytest.approx(sum(o.result.energy["source_work"][-1] for o in one))
+
+
+def test_realisations_are_written_each_in_its_own_frame(tmp_path):
+    from taichigran.run import run_scene
+    scene = make_scene(run={"realisations": 3, "duration": 5e-6})
+    run_scene(scene, tmp_path, render=False, fit=False, progress=False)
+    tr = np.load(tmp_path / "traces.npz")
+    assert list(tr["realisation"]) == [0, 1, 2] and list(tr["receiver_group"]) == [0, 0, 0]
+    assert np.allclose(tr["receiver_grain_xy"], tr["receiver_grain_xy"][0])   # same lattice site
+    assert np.allclose(tr["receiver_distance"], tr["receiver_distance"][0])
+    assert np.allclose(tr["velocity"], tr["velocity"][0], rtol=0, atol=1e-12 * np.abs(tr["velocity"]).max())
