@@ -20,6 +20,9 @@ VERB_MODULES = (
     "taichigran.render",
     "taichigran.rte",
     "taichigran.fitting",
+    "taichigran.disorder",
+    "taichigran.sweep",
+    "taichigran.absorption",
 )
 
 
