@@ -82,11 +82,13 @@ def first_reflection_distance(source, receiver, box) -> float:
 
 
 def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, eq10, *,
-            box=None) -> dict:
+            box=None, f_max=None) -> dict:
     """Measured P and S group speeds (m/s, or None) from traces [n, nt, 2] at `frequency` (Hz).
     `eq10` = (vP, vS) of Eq. 10, the fastest each wave can travel in the lattice: a direct wave at
     distance d is looked for between delay + d / v and delay + 2 d / v, and with rigid walls
-    (`box`) before the first reflection can arrive at vP."""
+    (`box`) before the first reflection can arrive at vP. The lag between receivers on one ray
+    (`v*_xcorr`) is given only in the long-wavelength regime (frequency < f_max / 4), where the
+    pulse keeps its shape; higher up the lattice disperses it and a lag means nothing."""
     source_xy = np.asarray(source_xy, float)
     rel = np.asarray(receiver_xy, float) - source_xy
     dist = np.linalg.norm(rel, axis=1)
@@ -103,7 +105,8 @@ def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, eq
             if box is not None:
                 t_max = min(t_max, delay + first_reflection_distance(source_xy, receiver_xy[i], box) / eq10[0])
             picks.append(pick(t, velocity[i], frequency, delay + dist[i] / v_fast - 0.5 / frequency, t_max))
-        _xcorr(out, wave, t, velocity, idx, rel, dist)
+        if f_max is None or frequency < f_max / 4:
+            _xcorr(out, wave, t, velocity, idx, rel, dist)
         found = np.array([p is not None for p in picks], bool)
         idx = idx[found]
         picks = np.array([p for p in picks if p is not None])

@@ -230,7 +230,8 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     src_xy = packing.xy[model.source_id]
     measured = arrivals.measure(result.t, result.traces[first], rec_xy, src_xy, src.direction, src.delay,
                                 src.frequency, (vp, vs),
-                                box=packing.box if scene.boundary.kind == "rigid" else None)
+                                box=packing.box if scene.boundary.kind == "rigid" else None,
+                                f_max=theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi))
     e = result.energy
     budget = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
     work = float(np.max(np.abs(e["source_work"]))) if len(e["source_work"]) else 0.0
