@@ -46,15 +46,7 @@ def add_cli(sub):
 
 
 def _overrides(args) -> dict:
-    out = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or key.count(".") != 1:
-            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. run.duration=2e-5")
-        try:
-            out[key] = scene_mod.tomllib.loads(f"v = {value}")["v"]
-        except scene_mod.tomllib.TOMLDecodeError:
-            out[key] = value                       # a bare word: a string
+    out = scene_mod.parse_overrides(args.set)
     for key, value in (("run.arch", args.arch), ("run.precision", args.precision),
                        ("run.duration", args.duration)):
         if value is not None:

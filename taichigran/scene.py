@@ -169,6 +169,21 @@ def resolve(name_or_path: str | Path) -> Path:
     raise UserError(f"{name_or_path}: no such scene file (bundled scenes: {', '.join(bundled_scenes())})")
 
 
+def parse_overrides(items) -> dict:
+    """`--set TABLE.KEY=VALUE` items to {"TABLE.KEY": value}, the value in TOML syntax (a bare word
+    is taken as a string)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key.count(".") != 1:
+            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. run.duration=2e-5")
+        try:
+            out[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = value
+    return out
+
+
 def load(name_or_path: str | Path, overrides: dict | None = None) -> Scene:
     """Read, validate and resolve a scene. `overrides` maps 'table.key' to a value (e.g. from the CLI)."""
     path = resolve(name_or_path)
