@@ -424,7 +424,7 @@ def measure(frequency: float, theta: float, wave: str, face: str, kinds, g: Grai
 
 
 def table(kinds=("dashpot", "eq11", "layer"), frequencies=(100e3, 200e3, 300e3, 400e3, 500e3, 600e3),
-          angles=(0, 10, 20, 30, 40, 50, 60, 70, 80), waves=WAVES, faces=FACES, g: Grains = Grains(), *,
+          angles=(0, 10, 20, 30, 40, 50, 60, 70), waves=WAVES, faces=FACES, g: Grains = Grains(), *,
           layer_grains: int | None = None, layer_damping: float | None = None,
           layer_power: float = layer_mod.DEFAULT_POWER, sigma_wavelengths: float = 1.0,
           dt_safety: float | None = None, progress=None) -> dict:
@@ -502,7 +502,7 @@ def figure(result: dict, path: Path):
     cmap = plt.get_cmap("viridis")
     fig, axes = plt.subplots(len(waves), len(kinds), figsize=(4.2 * len(kinds), 3.6 * len(waves)),
                              squeeze=False, sharey=True)
-    nines = lambda a: -np.log10(np.maximum(1 - np.asarray(a, float), 1e-8))
+    nines = lambda a: -np.log10(np.maximum(1 - np.asarray(a, float), 1e-8)) + 0.0
     for i, wv in enumerate(waves):
         for j, k in enumerate(kinds):
             ax = axes[i, j]
@@ -519,15 +519,15 @@ def figure(result: dict, path: Path):
             ax.text(1, nines(PAPER_EFFICIENCY), " paper 92.11 %", color="crimson", va="bottom", fontsize=8)
             ax.set_title(f"{k}, incident {wv}" + (f" ({result['layer']['grains']} grains)" if k == "layer"
                                                   else ""), fontsize=10)
-            ax.set_xlabel("incidence angle (deg, phase direction from the normal)")
+            ax.set_xlabel("incidence angle (deg from the normal)")
             ax.set_xlim(0, 90)
-            ticks = [0, 1, 2, 3, 4, 5, 6]
-            ax.set_yticks(ticks)
-            ax.set_yticklabels(["0", "90", "99", "99.9", "99.99", "99.999", "99.9999"])
-            ax.set_ylim(0, 6.5)
+            ax.set_yticks(range(9))
+            ax.set_yticklabels(["0", "90", "99", "99.9", "99.99", "99.999", "99.9999", "99.99999",
+                                "99.999999"])
+            ax.set_ylim(0, 8.2)
             ax.grid(alpha=0.3)
             if j == 0:
-                ax.set_ylabel("energy absorbed (%)")
+                ax.set_ylabel("energy absorbed (%, log of the rest)")
     axes[0, 0].legend(fontsize=7, title="solid: face x, dashed: y", title_fontsize=7)
     fig.suptitle("Plane-wave packets into each boundary (Table 1 grains, energy, all reflected modes)",
                  fontsize=11)
@@ -629,7 +629,8 @@ def add_cli(sub):
     p.add_argument("--frequencies", help="centre frequencies in Hz, comma-separated "
                    "(default 100e3,200e3,...,600e3)")
     p.add_argument("--angles", help="incidence angles in degrees from the normal, comma-separated "
-                   "(default 0,10,...,80)")
+                   "(default 0,10,...,70; 80 costs as much again: packets that slow along the normal "
+                   "need long strips)")
     p.add_argument("--waves", choices=("P", "S", "both"), default="both", help="incident wave (default both)")
     p.add_argument("--faces", choices=("x", "y", "both"), default="both",
                    help="face normal: x (along a bond) or y (perpendicular to the bonds); default both")
@@ -649,15 +650,29 @@ def add_cli(sub):
     p.add_argument("--json", type=Path, help="table as JSON (default OUT/absorption.json)")
     p.add_argument("--csv", type=Path, help="table as CSV (default OUT/absorption.csv)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--replot", type=Path, metavar="JSON", help="redraw OUT/absorption.png and the CSV "
+                   "from a table written before (no runs)")
     p.set_defaults(func=_cli)
 
 
 def _cli(args) -> int:
+    if args.replot is not None:
+        try:
+            result = __import__("json").loads(args.replot.read_text())
+            result["rows"], result["layer"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise UserError(f"{args.replot}: --replot needs a table written by this verb ({err})") from None
+        paths = [save_text(args.csv or args.out / "absorption.csv", _csv(result["rows"]))]
+        figure(result, args.out / "absorption.png")
+        print(format_result(result))
+        for p in paths + [args.out / "absorption.png"]:
+            print(p)
+        return 0
     g = Grains()
     f_max = theory.omega_max(g.k_n, g.mass) / (2 * math.pi)
     kinds = tuple(dict.fromkeys(args.boundary or ("dashpot", "eq11", "layer")))
     freqs = (100e3, 400e3, 600e3) if args.quick else tuple(100e3 * k for k in range(1, 7))
-    angles = (0, 30, 60) if args.quick else tuple(range(0, 90, 10))
+    angles = (0, 30, 60) if args.quick else tuple(range(0, 80, 10))
     if args.frequencies:
         freqs = _floats("--frequencies", args.frequencies, 1.0, f_max, "Hz")
         if min(freqs) < 0.02 * f_max:
@@ -723,6 +738,7 @@ def format_result(result: dict) -> str:
                      f"(paper: 92.11 %)")
         for k, v in r1["kinds"].items():
             if k != "rigid" and "absorbed_energy" in v:
-                lines.append(f"  {k:9s} energy {100 * v['absorbed_energy']:.2f} %, amplitude "
-                             f"{100 * v['absorbed_amplitude']:.2f} %  ({v['grains']} grains)")
+                lines.append(f"  {k:9s} energy {100 * v['absorbed_energy']:.4f} % (reflected "
+                             f"{1 - v['absorbed_energy']:.2e} of the rigid box's), amplitude "
+                             f"{100 * v['absorbed_amplitude']:.4f} %  ({v['grains']} grains)")
     return "\n".join(lines)

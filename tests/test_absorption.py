@@ -101,6 +101,10 @@ def test_cli_writes_table_and_figure(tmp_path, capsys):
     assert (out / "absorption.csv").read_text().startswith("face,wave,frequency")
     assert (out / "absorption.png").stat().st_size > 10_000
     assert "energy absorbed" in capsys.readouterr().out
+    (out / "absorption.png").unlink()
+    assert main(["absorption", "--replot", str(out / "absorption.json"), "--out", str(out)]) == 0
+    assert (out / "absorption.png").stat().st_size > 10_000
+    assert main(["absorption", "--replot", str(out / "absorption.csv"), "--out", str(out)]) == 2
 
 
 @pytest.mark.parametrize("args, match", [
@@ -110,6 +114,7 @@ def test_cli_writes_table_and_figure(tmp_path, capsys):
     (["--angles", "95"], "--angles 95: must lie in \\[0, 85\\] degrees"),
     (["--layer-grains", "0"], "--layer-grains 0: must lie in"),
     (["--layer-damping", "-1"], "--layer-damping -1: must be >= 0"),
+    (["--dt-safety", "1.5"], "--dt-safety 1.5: must lie in \\(0, 1\\)"),
 ])
 def test_cli_errors(args, match, capsys):
     assert main(["absorption", "--no-receiver1", *args]) == 2
