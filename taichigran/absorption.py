@@ -644,7 +644,7 @@ def add_cli(sub):
                    f"the critical step (default {MEASURE_DT_SAFETY:g}; the scenes use 0.1, which changes the "
                    "results by under 0.4 percentage points)")
     p.add_argument("--quick", action="store_true", help="100, 400, 600 kHz at 0, 30, 60 deg, P only, and a "
-                   "shorter Receiver 1 run: about a minute")
+                   "shorter Receiver 1 run: under a minute (the default: about 2 min)")
     p.add_argument("--no-receiver1", action="store_true", help="skip the Fig. 3 Receiver 1 runs (Taichi)")
     p.add_argument("--out", type=Path, default=Path("media"), help="folder for absorption.png (default media)")
     p.add_argument("--json", type=Path, help="table as JSON (default OUT/absorption.json)")
