@@ -17,7 +17,9 @@ Generation (this stage only; the wave solver keeps its fixed contact list):
 5. the contact network from the final overlaps (pairs with R_i + R_j - |x_j - x_i| > 0, and grains
    overlapping a wall). Rattlers (grains with fewer than two contacts, walls counted) are removed,
    repeatedly, since removing one can make another; their number is reported. ``vacancy_fraction``
-   then removes grains at random (and again the rattlers it makes): fine for the bonded law, whose
+   then removes grains at random (its own random stream, so all vacancy fractions of one seed share
+   the relaxed packing and the cache holds that alone), and again the rattlers this makes: fine for
+   the bonded law, whose
    rest state is the working point, but it unbalances a relaxed packing, so the scene parser refuses
    it with the contact law.
 
@@ -48,7 +50,7 @@ import numpy as np
 from .errors import UserError
 from .packing import Packing, hexagonal
 
-GENERATOR_VERSION = 2      # part of the cache key: bump when generation changes its output
+GENERATOR_VERSION = 3      # part of the cache key: bump when generation changes its output
 GROW_FROM = 0.6            # radii start at this fraction of their final value
 GROW_STEPS = 2000          # FIRE steps over which the radii grow to their final value
 TOLERANCE = 1e-6           # equilibrium: max |net force| < TOLERANCE x mean contact force
@@ -78,8 +80,6 @@ def wall_contacts(p: Packing) -> np.ndarray:
 
 def statistics(p: Packing, normal_stiffness: float | None = None) -> dict:
     """Porosity, mean coordination, rattlers and size distribution of a packing (SI units)."""
-    x0, y0, x1, y1 = p.box
-    area = (x1 - x0) * (y1 - y0)
     z = p.coordination()
     d = 2 * p.radius
     total = z + wall_contacts(p)
@@ -193,21 +193,32 @@ def build(scene_packing, diameter: float, *, arch: str = "cpu", progress: bool =
     """The jittered or random packing a scene's [packing] table asks for (cached on disk)."""
     p = scene_packing
     params = {"kind": p.kind, "width": p.width, "height": p.height, "diameter": diameter,
-              "radius_spread": p.radius_spread, "target_porosity": p.target_porosity,
-              "vacancy_fraction": p.vacancy_fraction, "seed": p.seed}
+              "radius_spread": p.radius_spread, "target_porosity": p.target_porosity, "seed": p.seed}
     folder = cache_dir() if cache else None
-    path = folder / f"{cache_key(params)}.npz" if folder else None
-    if path is not None and path.is_file():
-        found = _load(path)
-        if found is not None:
-            return found
-    packing = generate(**params, arch=arch, progress=progress)
-    if path is not None:
-        try:
-            _save(path, packing)
-        except OSError as err:
-            print(f"taichigran: packing cache not written ({err})", file=sys.stderr)
-    return packing
+    path = folder / f"{cache_key(params)}.npz" if folder else None    # the relaxed packing only:
+    base = _load(path) if path is not None and path.is_file() else None  # vacancies are cheap
+    if base is None:
+        base = generate(**params, arch=arch, progress=progress)
+        if path is not None:
+            try:
+                _save(path, base)
+            except OSError as err:
+                print(f"taichigran: packing cache not written ({err})", file=sys.stderr)
+    return with_vacancies(base, p.vacancy_fraction, p.seed)
+
+
+def with_vacancies(p: DisorderedPacking, fraction: float, seed: int) -> DisorderedPacking:
+    """`p` with a `fraction` of its grains removed at random (its own random stream for `seed`), and
+    the rattlers that this makes."""
+    if fraction <= 0:
+        return p
+    keep = np.random.default_rng([seed, 2]).random(p.n) >= fraction
+    xy, r, contacts, overlap, more = _network(p.xy[keep], p.radius[keep], p.box)
+    info = {**p.info, "vacancy_fraction": fraction, "vacancies_removed": int(np.count_nonzero(~keep)),
+            "rattlers_removed": p.info.get("rattlers_removed", 0) + more}
+    out = DisorderedPacking(xy=xy, radius=r, contacts=contacts, overlap=overlap, box=p.box, info=info)
+    info["residual_force_relative"] = residual_force(out)
+    return out
 
 
 def generate(kind: str, width: float, height: float, diameter: float, radius_spread: float = 0.0,
@@ -215,16 +226,23 @@ def generate(kind: str, width: float, height: float, diameter: float, radius_spr
              arch: str = "cpu", progress: bool = False, tolerance: float = TOLERANCE,
              max_steps: int = MAX_STEPS) -> DisorderedPacking:
     """Generate a packing (no cache). Lengths in m; see the module docstring for the method."""
+    base = _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed, arch=arch,
+                    progress=progress, tolerance=tolerance, max_steps=max_steps)
+    return with_vacancies(base, vacancy_fraction, seed)
+
+
+def _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed, *, arch, progress,
+             tolerance, max_steps) -> DisorderedPacking:
     t_start = time.perf_counter()
     rng = np.random.default_rng(seed)
     R = diameter / 2
     if kind == "jittered" and radius_spread == 0 and target_porosity is None:
-        lattice = hexagonal(width, height, diameter, vacancy_fraction, seed)   # nothing to relax
+        lattice = hexagonal(width, height, diameter)                # nothing to relax
         return DisorderedPacking(xy=lattice.xy, radius=lattice.radius, contacts=lattice.contacts,
                                  overlap=lattice.overlap, box=lattice.box, info={
                                      "kind": kind, "seed": seed, "radius_spread": 0.0,
                                      "target_porosity": float(disorder_porosity(lattice)),
-                                     "vacancy_fraction": vacancy_fraction, "grains_generated": lattice.n,
+                                     "vacancy_fraction": 0.0, "grains_generated": lattice.n,
                                      "rattlers_removed": 0, "vacancies_removed": 0, "steps": 0,
                                      "converged": True, "residual_force_relative": 0.0,
                                      "wall_time": time.perf_counter() - t_start,
@@ -263,17 +281,11 @@ def generate(kind: str, width: float, height: float, diameter: float, radius_spr
                                            label=f"{kind} packing ({len(r)} grains)")
     generated = len(r)
     xy, r, contacts, overlap, rattlers = _network(xy, r, box)
-    vacancies = 0
-    if vacancy_fraction > 0 and len(r):
-        keep = rng.random(len(r)) >= vacancy_fraction
-        vacancies = int(np.count_nonzero(~keep))
-        xy, r, contacts, overlap, more = _network(xy[keep], r[keep], box)
-        rattlers += more
     x0, y0, x1, y1 = box
     info = {
         "kind": kind, "seed": seed, "radius_spread": radius_spread, "target_porosity": float(target),
-        "vacancy_fraction": vacancy_fraction, "grains_generated": generated,
-        "rattlers_removed": rattlers, "vacancies_removed": vacancies, "steps": steps,
+        "vacancy_fraction": 0.0, "grains_generated": generated,
+        "rattlers_removed": rattlers, "vacancies_removed": 0, "steps": steps,
         "converged": converged, "residual_force_relative": residual,
         "porosity_generated": float(target),
         "wall_time": time.perf_counter() - t_start, "generator_version": GENERATOR_VERSION,
@@ -284,9 +296,8 @@ def generate(kind: str, width: float, height: float, diameter: float, radius_spr
         raise UserError(f"[packing] target_porosity = {target:g}: the {kind} packing does not jam (mean "
                         f"coordination {z_mean:.2f}, {len(r)} of {generated} grains in the force network);"
                         " frictionless disks jam below a porosity of about 0.16: lower it")
-    if vacancies == 0:
-        info["residual_force_relative"] = residual_force(
-            Packing(xy=xy, radius=r, contacts=contacts, overlap=overlap, box=box))
+    info["residual_force_relative"] = residual_force(
+        Packing(xy=xy, radius=r, contacts=contacts, overlap=overlap, box=box))
     return DisorderedPacking(xy=xy, radius=r, contacts=contacts, overlap=overlap,
                              box=(float(x0), float(y0), float(x1), float(y1)), info=info)
 
@@ -577,23 +588,23 @@ def _cli(args) -> int:
     return 0
 
 
-def draw(p: Packing, path, *, normal_stiffness: float = 1.0, title: str = "", max_px: int = 2000):
+def draw(p: Packing, path, *, normal_stiffness: float = 1.0, title: str = "", max_px: int = 1200):
     """PNG of the grains (outlines) and their contacts, coloured and sized by Kn x rest overlap (N)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import EllipseCollection, LineCollection
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import Circle
 
     from .io import save_figure
 
     x0, y0, x1, y1 = p.box
     aspect = (y1 - y0) / (x1 - x0)
     width_in = 10.0
-    fig, ax = plt.subplots(figsize=(width_in, max(width_in * aspect, 2.5) + 0.8), layout="constrained")
-    d = 2e3 * p.radius                                  # mm
-    ax.add_collection(EllipseCollection(d, d, np.zeros(p.n), units="xy", offsets=p.xy * 1e3,
-                                        offset_transform=ax.transData, facecolors="0.93",
-                                        edgecolors="0.6", linewidths=0.3))
+    fig, ax = plt.subplots(figsize=(width_in, max(0.8 * width_in * aspect, 2.5) + 0.8),
+                           layout="constrained")
+    ax.add_collection(PatchCollection([Circle(c, r) for c, r in zip(p.xy * 1e3, p.radius * 1e3)],
+                                      facecolors="0.93", edgecolors="0.6", linewidths=0.3))
     force = normal_stiffness * p.overlap
     segs = p.xy[p.contacts] * 1e3                       # [M, 2, 2] mm
     if len(segs):

@@ -19,7 +19,9 @@ A sweep file (TOML; paths relative to it)::
 each realisation). A point is finished when its summary.json and fit.json exist (summary.json alone
 when the fit is off); a rerun skips finished points and only fits a point whose run finished but whose
 fit did not. Results: ``OUT/table.csv`` and ``OUT/table.json`` (one row per point and receiver group,
-plus the joint fit of all groups), ``OUT/sweep.png``.
+plus the joint fit of all groups; porosity and coordination averaged over the realisations; l with its
+interval, the transport velocity v the fit used and v l, which a diffusive envelope constrains better
+than l alone), ``OUT/sweep.png``.
 
 Execution: a local process pool (``--workers N``, default one per core; Taichi state is per process, so
 each worker runs its points one after another on cores / N threads), or an existing Dask distributed
@@ -34,7 +36,6 @@ import importlib.util
 import io as _io
 import itertools
 import json
-import math
 import os
 import sys
 import time
@@ -268,7 +269,8 @@ def run_sweep(sweep: Sweep | str | Path, *, workers: int | None = None, schedule
             continue
         from . import scene as scene_mod
         s = scene_mod.load(t["scene"], t["overrides"])
-        key = json.dumps([s.packing.__dict__, s.material.diameter, s.run.realisations], sort_keys=True,
+        relaxed = replace(s.packing, vacancy_fraction=0.0)         # vacancies: cheap, on top
+        key = json.dumps([relaxed.__dict__, s.material.diameter, s.run.realisations], sort_keys=True,
                          default=str)
         if key not in seen:
             seen.add(key)
@@ -283,7 +285,9 @@ def run_sweep(sweep: Sweep | str | Path, *, workers: int | None = None, schedule
     wall = time.perf_counter() - t0
     notes = ([fit_note] if fit_note else []) + [f"{label} failed: {err}" for label, err in failed]
     save_json(out / "table.json", {"name": sweep.name, "columns": table["columns"], "rows": table["rows"],
-                                   "notes": notes, "units": "SI: m, Hz; mean free path l in m"})
+                                   "notes": notes, "units": "SI: m, Hz, m/s; mean_free_path l, l_low, l_high "
+                                   "(interval) in m; velocity: the fit's transport velocity; v_times_l "
+                                   "(m^2/s): what a diffusive envelope constrains best"})
     save_text(out / "table.csv", table["csv"])
     chart = None
     if any(r.get("mean_free_path") is not None for r in table["rows"]):
@@ -389,6 +393,8 @@ def collect(sweep: Sweep, tasks: list) -> dict:
             entries = [{"group": None, "distance": None, "mean_free_path": None, "l_low": None,
                         "l_high": None, "velocity": None, "misfit": None, "flags": None, "warnings": None}]
         for e in entries:
+            v, l = e.get("velocity"), e.get("mean_free_path")
+            e["v_times_l"] = v * l if v is not None and l is not None else None     # m^2/s
             rows.append({**base, **e, "status": "done" if finished(folder, sweep.fit) else "missing"})
     columns = list(dict.fromkeys(k for r in rows for k in r))
     buf = _io.StringIO()
@@ -416,6 +422,7 @@ def plot(sweep: Sweep, rows: list, path: Path) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     import numpy as np
 
     from .io import save_figure
@@ -424,7 +431,7 @@ def plot(sweep: Sweep, rows: list, path: Path) -> Path:
     use = [r for r in rows if (r["group"] == "joint") == joint and r.get("porosity") is not None]
     other = [k for k, _ in sweep.grid if k not in ("source.frequency",) and k.split(".")[0] != "packing"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained", sharey=True)
-    series = {}
+    series, any_loose = {}, False
     for r in use:
         key = (r.get("source.frequency", r.get("frequency")),) + (() if joint else (r["group"],)) + tuple(r.get(k) for k in other)
         series.setdefault(key, []).append(r)
@@ -449,6 +456,7 @@ def plot(sweep: Sweep, rows: list, path: Path) -> Path:
             ax.errorbar(x[~loose], y[~loose], yerr=[y[~loose] - lo[~loose], shown_hi[~loose] - y[~loose]],
                         fmt="o", color=colour, capsize=3, label=label)
             if loose.any():
+                any_loose = True
                 ax.errorbar(x[loose], y[loose], yerr=[y[loose] - lo[loose], shown_hi[loose] - y[loose]],
                             fmt="o", mfc="white", color=colour, capsize=3, uplims=False,
                             label=f"{label}: interval open / > x10 (poorly constrained)")
@@ -459,7 +467,10 @@ def plot(sweep: Sweep, rows: list, path: Path) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3, which="both")
         ax.set_yscale("log")
-    axes[1].text(0.02, 0.02, ax_note, transform=axes[1].transAxes, fontsize=7, color="0.3")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+    if any_loose:
+        axes[1].text(0.02, 0.02, ax_note, transform=axes[1].transAxes, fontsize=7, color="0.3")
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{sweep.name}: RTE mean free path" + (" (joint fit of all receiver groups)" if joint
                                                          else "") + ", bars: interval from the misfit profile",
