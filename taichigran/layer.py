@@ -97,21 +97,41 @@ class Extended:
     sides: tuple
 
 
-def extend(packing: Packing, grains: int, diameter: float, sides: tuple = SIDES) -> Extended:
+def _region_sites(width: float, height: float, diameter: float):
+    """Row range and per-parity column ranges of `packing.hexagonal(width, height, diameter)`."""
+    r, dy = diameter / 2, math.sqrt(3) / 2 * diameter
+    rows = int(np.floor((height - diameter) / dy * (1 + 1e-12))) + 1
+    cols = [int(np.floor((width - r - (r + par * r)) / diameter * (1 + 1e-12))) + 1 for par in (0, 1)]
+    return (0, rows - 1), [(0, cols[0] - 1), (0, cols[1] - 1)]
+
+
+def extend(packing: Packing, grains: int, diameter: float, sides: tuple = SIDES,
+           region: "tuple | None" = None) -> Extended:
     """Grow a hexagonal `packing` by `grains` lattice columns/rows on each of `sides` (left, bottom,
     right, top). Existing grains keep index and position; new ones (no vacancies) are appended; the
     box is the new outer edge. Rows outside the region span the region's columns, plus the left/right
-    layers where those are grown too (corners)."""
-    lat = lattice_of(packing, diameter)
-    i, j = lat.indices(packing.xy)
+    layers where those are grown too (corners). `region` = (width, height) (m) of the scene's
+    hexagonal packing gives the lattice sites exactly, vacancies or not; without it they are taken
+    from the grains present."""
     n = int(grains)
     grow = {s: (n if s in sides else 0) for s in SIDES}
-    j_lo, j_hi = int(j.min()), int(j.max())
+    if region is not None:
+        lat = Lattice(x0=diameter / 2, y0=diameter / 2, diameter=diameter)   # packing.hexagonal's
+        i, j = lat.indices(packing.xy)
+        if not np.allclose(lat.xy(i, j), packing.xy, atol=1e-6 * diameter):
+            raise ValueError("a damping layer needs the grains on a triangular lattice (hexagonal packing)")
+        (j_lo, j_hi), col_range = _region_sites(region[0], region[1], diameter)
+    else:
+        lat = lattice_of(packing, diameter)
+        i, j = lat.indices(packing.xy)
+        j_lo, j_hi = int(j.min()), int(j.max())
+        col_range = []
+        for par in (0, 1):
+            same = i[(j % 2) == par] if np.any((j % 2) == par) else i
+            col_range.append((int(same.min()), int(same.max())))
     new = []
     for row in range(j_lo - grow["bottom"], j_hi + grow["top"] + 1):
-        par = row % 2
-        same = i[(j % 2) == par] if np.any((j % 2) == par) else i
-        i_lo, i_hi = int(same.min()), int(same.max())
+        i_lo, i_hi = col_range[row % 2]
         cols = np.arange(i_lo - grow["left"], i_hi + grow["right"] + 1)
         if j_lo <= row <= j_hi:
             cols = cols[(cols < i_lo) | (cols > i_hi)]
@@ -123,8 +143,11 @@ def extend(packing: Packing, grains: int, diameter: float, sides: tuple = SIDES)
     r = diameter / 2
     box = (float(np.min(xy[:, 0]) - r), float(np.min(xy[:, 1]) - r),
            float(np.max(xy[:, 0]) + r), float(np.max(xy[:, 1]) + r))
-    inner = (float(packing.xy[:, 0].min()), float(packing.xy[:, 1].min()),
-             float(packing.xy[:, 0].max()), float(packing.xy[:, 1].max()))
+    sites = lat.xy(np.array([col_range[j_lo % 2][0], col_range[(j_lo + 1) % 2][0],
+                             col_range[j_lo % 2][1], col_range[(j_lo + 1) % 2][1]]),
+                   np.array([j_lo, j_lo + 1, j_lo, j_lo + 1]))
+    inner = (float(sites[:, 0].min()), lat.xy(np.array([0]), np.array([j_lo]))[0, 1],
+             float(sites[:, 0].max()), lat.xy(np.array([0]), np.array([j_hi]))[0, 1])
     return Extended(Packing(xy=xy, radius=radius, contacts=contacts, overlap=overlap, box=box),
                     n_region=packing.n, inner=inner, lattice=lat, grains=n, sides=tuple(sides))
 

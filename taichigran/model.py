@@ -167,7 +167,8 @@ def merge(models: list) -> Model:
 def build(scene, packing: Packing) -> Model:
     if scene.boundary.kind == "layer":     # grains added outside the region (taichigran.layer)
         from . import layer as layer_mod
-        layer_ext = layer_mod.extend(packing, scene.boundary.layer_grains, scene.material.diameter)
+        layer_ext = layer_mod.extend(packing, scene.boundary.layer_grains, scene.material.diameter,
+                                     region=(scene.packing.width, scene.packing.height))
         packing = layer_ext.packing
     mat, n = scene.material, packing.n
     thickness = mat.thickness

@@ -132,3 +132,19 @@ def test_default_layer_follows_the_source_frequency():
 def test_layer_scene_errors(boundary, packing, match):
     with pytest.raises(UserError, match=match):
         make_scene(boundary=boundary, packing=packing)
+
+
+def test_layer_around_a_packing_with_vacancies_is_the_full_lattices():
+    """Vacancies stay vacancies: the layer is built from the scene's lattice, not the grains left."""
+    full = make_scene(boundary={"kind": "layer", "layer_grains": 4})
+    holey = make_scene(boundary={"kind": "layer", "layer_grains": 4}, packing={"vacancy_fraction": 0.5})
+    models = []
+    for scene in (full, holey):
+        p = packing_mod.build(scene.packing, D)
+        m = model_mod.build(scene, p)
+        assert np.array_equal(m.packing.xy[: p.n], p.xy)
+        models.append((p, m))
+    (p0, m0), (p1, m1) = models
+    assert p1.n < 0.6 * p0.n
+    assert np.allclose(m0.packing.xy[p0.n:], m1.packing.xy[p1.n:])   # the same layer grains
+    assert np.allclose(m0.packing.box, m1.packing.box)
