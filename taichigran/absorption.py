@@ -148,7 +148,7 @@ class Wave:
     v_out_min: float
 
 
-def FACE(face: str):
+def face_geometry(face: str):
     """Outward normal of the face under test, its tangent, the Bloch period (m) in units of D,
     and the lattice spacing along the normal (in D)."""
     if face == "x":      # left edge: normal -x (along a bond); period 2 rows = sqrt(3) D along y
@@ -160,7 +160,7 @@ def plane_wave(frequency: float, theta_deg: float, wave: str, face: str, g: Grai
     """The incident mode, or None where the lattice has no such propagating wave (the S branch
     perpendicular to the bonds stops at 386 kHz, both branches along the bonds near 580 kHz)."""
     k, m, a = g.k_n, g.mass, g.diameter
-    out_n, tangent, _, _ = FACE(face)
+    out_n, tangent, _, _ = face_geometry(face)
     branch = WAVES.index(wave)
     omega = 2 * math.pi * frequency
     th = math.radians(theta_deg)
@@ -244,28 +244,30 @@ def _bloch_stiffness(xy: np.ndarray, radius: np.ndarray, contacts: np.ndarray, k
 
 def strip(face: str, depth: float, kind: str, g: Grains, q_t: float = 0.0, *, layer_grains: int = 0,
           layer_damping: float = layer_mod.DEFAULT_DAMPING, layer_power: float = layer_mod.DEFAULT_POWER,
-          extension: int = 0) -> Strip:
+          extension: int = 0, periods: int = 1) -> Strip:
     """A Bloch strip whose region reaches `depth` (m) from the face, with boundary `kind` on the face
-    (rigid, dashpot, eq11, layer, or "reference": `extension` undamped lattice spacings beyond it)."""
+    (rigid, dashpot, eq11, layer, or "reference": `extension` undamped lattice spacings beyond it),
+    `periods` lattice periods wide (1 for the measurement; more to check the Bloch sides)."""
     D = g.diameter
-    out_n, tangent, period_d, spacing_d = FACE(face)
+    out_n, tangent, period_d, spacing_d = face_geometry(face)
     cells = max(int(math.ceil(depth / (spacing_d * D))) + 1, 4)
     if face == "x":
-        region = packing_mod.hexagonal((cells + 0.5 + 1e-6) * D, (1 + 1e-6) * D + math.sqrt(3) / 2 * D, D)
+        region = packing_mod.hexagonal((cells + 0.5 + 1e-6) * D,
+                                       (1 + 1e-6) * D + (2 * periods - 1) * math.sqrt(3) / 2 * D, D)
         side = "left"
     else:
-        region = packing_mod.hexagonal((1.5 + 1e-6) * D, (1 + 1e-6) * D + (cells - 1) * math.sqrt(3) / 2 * D, D)
+        region = packing_mod.hexagonal((periods + 0.5 + 1e-6) * D,
+                                       (1 + 1e-6) * D + (cells - 1) * math.sqrt(3) / 2 * D, D)
         side = "bottom"
     grow = {"layer": layer_grains, "reference": extension}.get(kind, 0)
     ext = layer_mod.extend(region, grow, D, sides=(side,))
     p = ext.packing
-    per_cell = 2 if face == "x" else 1                   # grains per lattice spacing of depth
-    assert ext.n_region == per_cell * cells * (1 if face == "x" else 1), "strip lattice"
+    assert ext.n_region == (2 if face == "x" else 1) * cells * periods, "lattice periods of the strip"
 
     n = p.n
     mass = np.full(n, g.mass)
-    shift = tangent * period_d * D
-    phase = q_t * period_d * D
+    shift = tangent * period_d * D * periods
+    phase = q_t * period_d * D * periods
     K = _bloch_stiffness(p.xy, p.radius, p.contacts, g.k_n, shift, phase)
     keep = np.zeros(n, bool)
     keep[: ext.n_region] = True
@@ -342,7 +344,7 @@ def _energy(s: Strip, u: np.ndarray, v: np.ndarray) -> float:
 def measure(frequency: float, theta: float, wave: str, face: str, kinds, g: Grains = Grains(), *,
             layer_grains: int | None = None, layer_damping: float | None = None,
             layer_power: float = layer_mod.DEFAULT_POWER, sigma_wavelengths: float = 1.0,
-            dt_safety: float | None = None) -> dict:
+            dt_safety: float | None = None, periods: int = 1, real: bool = False) -> dict:
     """Energy absorbed (fraction) and |R| of each boundary kind for one incident plane wave (the layer:
     the scene defaults for a 400 kHz source unless given; a dict kind {kind, label, layer_*} overrides).
     Returns {"theta": actual phase angle (deg), "kinds": {kind: {absorbed, R}}, ...}, or
@@ -354,7 +356,7 @@ def measure(frequency: float, theta: float, wave: str, face: str, kinds, g: Grai
     layer_grains = grains0 if layer_grains is None else layer_grains
     layer_damping = damping0 if layer_damping is None else layer_damping
     D = g.diameter
-    out_n, tangent, period_d, spacing_d = FACE(face)
+    out_n, tangent, period_d, spacing_d = face_geometry(face)
     q_t = float(w.q @ tangent)
     vp, vs = theory.eq10_speeds(D, g.k_n, g.mass)
     v_max = 1.05 * vp
@@ -381,6 +383,8 @@ def measure(frequency: float, theta: float, wave: str, face: str, kinds, g: Grai
         envp = np.exp(-((xi_prev - xi_c) ** 2) / (2 * sigma ** 2))
         u0 = (env0 * ph)[:, None] * w.p
         up = (envp * ph * np.exp(1j * omega_d * dt))[:, None] * w.p
+        if real:                        # a real field: needs q_t commensurate with the strip's width
+            u0, up = u0.real, up.real
         return u0, (u0 - up) / dt
 
     def run(s: Strip):
@@ -389,7 +393,7 @@ def measure(frequency: float, theta: float, wave: str, face: str, kinds, g: Grai
                            n_record=s.n_region)
         return rec
 
-    ref_strip = strip(face, depth, "reference", g, q_t, extension=ext_cells)
+    ref_strip = strip(face, depth, "reference", g, q_t, extension=ext_cells, periods=periods)
     ref = run(ref_strip)
     e_inc = _energy(ref_strip, *ref[0])
     out = {"propagates": True, "theta": float(math.degrees(math.atan2(abs(q_t), float(w.q @ out_n)))),
@@ -405,7 +409,7 @@ def measure(frequency: float, theta: float, wave: str, face: str, kinds, g: Grai
         label = spec.pop("label", spec["kind"])
         opts = {"layer_grains": layer_grains, "layer_damping": layer_damping, "layer_power": layer_power}
         opts.update({k: v for k, v in spec.items() if k != "kind"})
-        s = strip(face, depth, spec["kind"], g, q_t, **opts)
+        s = strip(face, depth, spec["kind"], g, q_t, periods=periods, **opts)
         assert s.n_region == ref_strip.n_region
         rec = run(s)
         e_ref = max(_energy(s, rec[f][0] - ref[f][0], rec[f][1] - ref[f][1]) for f in frames if f > 0)

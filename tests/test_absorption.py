@@ -59,6 +59,24 @@ def test_oblique_packet_is_bloch_periodic_and_at_the_angle_asked():
     assert A.plane_wave(600e3, 0.0, "S", "y", A.Grains()) is None
 
 
+def test_bloch_sides_give_what_a_wide_real_strip_gives():
+    """One lattice period with Bloch sides against 6 periods with plain periodic sides and a real
+    wave whose tangential wavenumber fits them (2 pi / 6 periods, about 33 degrees at 300 kHz)."""
+    g, M = A.Grains(), 6
+    q_t = 2 * math.pi / (M * math.sqrt(3) * g.diameter)
+    lo, hi = 1.0, 80.0
+    for _ in range(50):                                   # the angle whose q_t fits
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if A.plane_wave(300e3, mid, "P", "x", g).q[1] < q_t else (lo, mid)
+    kinds = ("dashpot", {"kind": "layer", "label": "layer", "layer_grains": 10, "layer_damping": 0.45})
+    one = A.measure(300e3, lo, "P", "x", kinds)
+    wide = A.measure(300e3, lo, "P", "x", kinds, periods=M, real=True)
+    assert 25 < one["theta"] < 40 and wide["reliable"]
+    for k in ("dashpot", "layer"):
+        r1, r6 = 1 - one["kinds"][k]["absorbed"], 1 - wide["kinds"][k]["absorbed"]
+        assert r6 == pytest.approx(r1, rel=1e-9), k          # measured: equal to 1e-15
+
+
 def test_numpy_stepping_is_the_solvers():
     """`integrate` (used by the plane-wave measurement) against the Taichi solver, with a layer."""
     sim = simulate(make_scene(boundary={"kind": "layer", "layer_grains": 3}, run={"duration": 10e-6}))
