@@ -112,3 +112,19 @@ def test_packing_verb_draws_and_prints(tmp_path, capsys):
     # a bad override: one line, exit status 2
     assert main(["packing", str(scene_file), "--set", "packing.radius_spread=2"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_vacancies_share_the_cached_relaxed_packing(tmp_path):
+    base = make_scene(packing={"kind": "random", "width": 5e-3, "height": 5e-3, "radius_spread": 0.2,
+                               "target_porosity": 0.14}, source={"position": [2.5e-3, 2.5e-3]},
+                      receivers=[{"position": [4e-3, 2.5e-3]}])
+    dense = packing_mod.build(base.packing, D)
+    from dataclasses import replace
+    loose = packing_mod.build(replace(base.packing, vacancy_fraction=0.2), D)
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1          # one relaxation for both
+    assert loose.info["cached"] and loose.info["vacancies_removed"] > 0
+    assert loose.n == dense.n - loose.info["vacancies_removed"] - (loose.info["rattlers_removed"]
+                                                                   - dense.info["rattlers_removed"])
+    s_dense, s_loose = disorder.statistics(dense), disorder.statistics(loose)
+    assert s_loose["porosity"] > s_dense["porosity"] + 0.15
+    assert s_loose["mean_coordination"] < s_dense["mean_coordination"] and s_loose["rattlers_left"] == 0
