@@ -51,13 +51,14 @@ WAVES = ("P", "S")
 PAPER_EFFICIENCY = 0.9211        # Fig. 4(c)
 # The rigid face reflects all the energy that reaches it: a measurement whose rigid run returns less
 # than 1 - CLOSURE_TOLERANCE of the packet's energy in time (packets straddling a band edge, where
-# part of the spectrum is slow or evanescent) is flagged unreliable and left out of worst cases.
+# part of the spectrum is slow or evanescent) is repeated with narrower-band packets, and flagged
+# unreliable and left out of worst cases if still off.
 CLOSURE_TOLERANCE = 0.02
 # Time step of the plane-wave runs, as a fraction of the critical step: the boundaries' absorption hardly
 # depends on it (against 0.1, the scenes' default: dashpot within 0.15, Eq. 11 within 0.4, the layer
 # within 0.0003 percentage points at 100-600 kHz), and 0.5 is 5 times cheaper.
 MEASURE_DT_SAFETY = 0.5
-RETRY_SIGMA = 3.0                # such a measurement is repeated once with a packet this much longer
+RETRY_SIGMA = (3.0, 8.0)         # such a measurement is repeated with packets this much longer
 
 
 def _dt_safety(value):
@@ -444,8 +445,10 @@ def table(kinds=("dashpot", "eq11", "layer"), frequencies=(100e3, 200e3, 300e3, 
         sw = sigma_wavelengths
         r = measure(f, a, wv, fc, kinds, g, layer_grains=layer_grains, layer_damping=layer_damping,
                     layer_power=layer_power, sigma_wavelengths=sw, dt_safety=dt_safety)
-        if r["propagates"] and not r["reliable"]:      # near a band edge: a narrower band, once
-            sw = RETRY_SIGMA * sigma_wavelengths
+        for factor in RETRY_SIGMA:                   # near a band edge: narrower bands
+            if not r["propagates"] or r["reliable"]:
+                break
+            sw = factor * sigma_wavelengths
             r = measure(f, a, wv, fc, kinds, g, layer_grains=layer_grains, layer_damping=layer_damping,
                         layer_power=layer_power, sigma_wavelengths=sw, dt_safety=dt_safety)
         base = {"face": fc, "wave": wv, "frequency": f, "angle_requested": a, "sigma_wavelengths": sw}
