@@ -58,6 +58,9 @@ MAX_STEPS = 400_000
 SKIN = 0.15                # Verlet skin, in diameters D
 SLOTS = 16                 # neighbour-list slots per grain
 BLOCK = 128                # grains per block of the deterministic reductions
+# FIRE parameters (Bitzek et al. 2006); time steps in units of sqrt(m_min / k)
+FIRE = {"dt0": 0.05, "dt_max": 0.35, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alpha0": 0.1,
+        "f_alpha": 0.99}
 JAM_COORDINATION = 2.5     # below this mean z (non-rattlers) the packing has no force network
 DEFAULT_RANDOM_POROSITY = 0.15
 
@@ -479,10 +482,11 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
             x[i] += dt * vi
 
     # FIRE (Bitzek et al. 2006), semi-implicit Euler
-    dt0 = 0.05 * math.sqrt(m_min)
-    dt_max = 0.35 * math.sqrt(m_min)
+    c = FIRE
+    dt0 = c["dt0"] * math.sqrt(m_min)
+    dt_max = c["dt_max"] * math.sqrt(m_min)
     dt_min = 0.02 * dt0
-    n_min, f_inc, f_dec, alpha0, f_alpha = 5, 1.1, 0.5, 0.1, 0.99
+    n_min, f_inc, f_dec, alpha0, f_alpha = c["n_min"], c["f_inc"], c["f_dec"], c["alpha0"], c["f_alpha"]
     dt, alpha, since_neg = dt0, alpha0, 0
     scale = grow_from if grow_steps > 0 else 1.0
     build_lists(scale)
