@@ -191,7 +191,7 @@ def _load(path: Path) -> DisorderedPacking | None:
 # Generation
 
 
-def build(scene_packing, diameter: float, *, arch: str = "cpu", progress: bool = False,
+def build(scene_packing, diameter: float, *, arch: str = "cpu", progress: bool = True,
           cache: bool = True) -> DisorderedPacking:
     """The jittered or random packing a scene's [packing] table asks for (cached on disk)."""
     p = scene_packing
@@ -529,20 +529,21 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
 
 
 class Progress:
-    """Progress lines on stderr (every few seconds) for long generations."""
+    """Progress lines on stderr every 10 s, for generations that take that long."""
 
     def __init__(self, label, enabled):
-        self.label, self.enabled, self.t0, self.last = label, enabled, time.perf_counter(), 0.0
+        self.label, self.enabled, self.t0 = label, enabled, time.perf_counter()
+        self.last, self.said = self.t0, False
 
     def __call__(self, k, residual):
         now = time.perf_counter()
-        if self.enabled and now - self.last > 5:
-            self.last = now
-            print(f"{self.label}: FIRE step {k}, residual force {residual:.1e}, "
-                  f"{now - self.t0:.0f} s", file=sys.stderr, flush=True)
+        if self.enabled and now - self.last > 10:
+            self.last, self.said = now, True
+            print(f"{self.label}: FIRE step {k}, residual force {residual:.1e} of the mean contact "
+                  f"force, {now - self.t0:.0f} s", file=sys.stderr, flush=True)
 
     def done(self, k, residual, converged):
-        if self.enabled:
+        if self.enabled and (self.said or not converged):
             print(f"{self.label}: {'relaxed' if converged else 'NOT relaxed'} after {k} FIRE steps "
                   f"(residual force {residual:.1e}), {time.perf_counter() - self.t0:.1f} s",
                   file=sys.stderr, flush=True)
