@@ -569,16 +569,7 @@ def add_cli(sub):
 def _cli(args) -> int:
     from . import packing as packing_mod, scene as scene_mod
 
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or key.count(".") != 1:
-            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. packing.radius_spread=0.2")
-        try:
-            overrides[key] = scene_mod.tomllib.loads(f"v = {value}")["v"]
-        except scene_mod.tomllib.TOMLDecodeError:
-            overrides[key] = value
-    scene = scene_mod.load(args.scene, overrides)
+    scene = scene_mod.load(args.scene, scene_mod.parse_overrides(args.set))
     if scene.packing.kind == "hexagonal":
         packing = packing_mod.build(scene.packing, scene.material.diameter)
     else:
