@@ -43,14 +43,14 @@ def add_cli(sub):
 
 
 def lattice_scene(width, height, *, precision="f32", boundary="free", frequency=400e3, dt_safety=0.5,
-                  duration=20e-6, receivers=None, arch="cpu"):
+                  duration=20e-6, receivers=None, arch="cpu", energy_samples=200):
     cx, cy = width / 2, height / 2
     raw = {"name": "bench", "packing": {"width": width, "height": height},
            "boundary": {"kind": boundary},
            "source": {"frequency": frequency, "position": [cx, cy]},
            "receivers": receivers or [{"position": [cx + 5e-3, cy]}],
            "run": {"duration": duration, "dt_safety": dt_safety, "precision": precision, "arch": arch},
-           "output": {"frame_interval": 0.0}}
+           "output": {"frame_interval": 0.0, "energy_samples": energy_samples}}
     return scene_mod.parse(raw, where="bench")
 
 
@@ -208,7 +208,7 @@ def run_accuracy(safeties, arch, progress) -> list[dict]:
 
     def scene(safety, precision):
         return lattice_scene(30e-3, 30e-3, precision=precision, boundary="rigid", dt_safety=safety,
-                             duration=30e-6, arch=arch,
+                             duration=30e-6, arch=arch, energy_samples=4,   # time the steps, not I/O
                              receivers=[{"ring": {"radius": 7e-3, "count": 8}}])
 
     ref = simulate(scene(0.05, "f64"))
@@ -320,7 +320,7 @@ def run(*, quick=False, arch="cpu", skip=(), progress=print) -> dict:
     if "throughput" not in skip:
         result["bandwidth_bytes_per_s"] = bandwidth()
         result["throughput"] = run_throughput(sizes, arch, progress)
-        bw = result["bandwidth_bytes_per_s"]["taichi_all_threads"]
+        bw = max(result["bandwidth_bytes_per_s"].values())     # the best copy measured
         for r in result["throughput"]:
             r["bandwidth_bound"] = bw / r["bytes_per_grain_step"]
             r["fraction_of_bound"] = r["taichi_all_threads"] / r["bandwidth_bound"]

@@ -294,6 +294,11 @@ class Solver:
         stops = sorted(stops)
         e_t, e_kin, e_pot, e_work, e_abs = [], [], [], [], []
         f_t, f_v, f_u = [], [], []
+        t = time.perf_counter()            # field readers compile on first use: not loop time
+        self.acc.to_numpy(), self.kin[None], self.pot[None]
+        if frame_every:
+            self.u.to_numpy(), self.v.to_numpy()
+        readers = time.perf_counter() - t
         t_loop = time.perf_counter()
         n = 0
         first_launch = {}                  # compile + one launch of each kernel, kept out of the loop time
@@ -348,7 +353,8 @@ class Solver:
             frames = {"t": np.array(f_t), "velocity": np.stack(f_v), "displacement": np.stack(f_u)}
         return Result(t=np.arange(steps) * self.dt, traces=traces, energy=energy, frames=frames,
                       steps=steps, dt=self.dt,
-                      wall={"setup": self.setup_time, "first_launches": sum(first_launch.values()),
+                      wall={"setup": self.setup_time,
+                            "first_launches": sum(first_launch.values()) + readers,
                             "time_loop": loop_time},
                       opened_contact_steps=int(acc[2]), max_displacement=float(acc[3]),
                       threads=self.threads)
