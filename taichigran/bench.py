@@ -4,7 +4,7 @@
    f32 and f64, on one and on all threads, beside the same step written with vectorised NumPy, all in
    one run so that the ratios hold on a noisy machine; with the fraction of the memory-bandwidth
    bound (bytes a grain-step must move / a large copy's bandwidth).
-2. Accuracy of the same step: receiver-trace error against a reference (f64, dt_safety 0.05) and the
+2. Accuracy of the same step: receiver-trace error against a reference (f64, dt_safety 0.02) and the
    error of the measured wave speed against the lattice's dispersion relation, for dt_safety 0.05 ...
    0.95 in f32 and f64; charted as wall time per simulated microsecond against trace error.
 3. The bundled scenes end to end (`python -m taichigran scene`), cold and with Taichi's kernel cache
@@ -200,6 +200,9 @@ def run_throughput(sizes, arch, progress) -> list[dict]:
 # 2. Accuracy
 
 
+REFERENCE_SAFETY = 0.02     # the reference run: f64, dt_safety 0.02
+
+
 def run_accuracy(safeties, arch, progress) -> list[dict]:
     from scipy.interpolate import CubicSpline
 
@@ -211,7 +214,7 @@ def run_accuracy(safeties, arch, progress) -> list[dict]:
                              duration=30e-6, arch=arch, energy_samples=4,   # time the steps, not I/O
                              receivers=[{"ring": {"radius": 7e-3, "count": 8}}])
 
-    ref = simulate(scene(0.05, "f64"))
+    ref = simulate(scene(REFERENCE_SAFETY, "f64"))
     spline = CubicSpline(ref.result.t, ref.result.traces, axis=1)
     m = ref.summary["grain_mass"]
     group = theory.group_velocity(400e3, 0.0, 3e9, m, D, "P")["group"]
@@ -302,7 +305,7 @@ def chart(result: dict, path: Path) -> Path:
             ax.annotate(f"{r['dt_safety']:.2f}", (r["wall_per_simulated_us"] * 1e3, r["trace_error"]),
                         fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.set(xscale="log", yscale="log", xlabel="wall time per simulated microsecond (ms)",
-           ylabel="receiver-trace error vs dt_safety 0.05",
+           ylabel=f"receiver-trace error vs f64, dt_safety {REFERENCE_SAFETY}",
            title="Speed against accuracy (labels: dt_safety)")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -358,6 +361,13 @@ def table(result: dict) -> str:
 def _cli(args) -> int:
     result = run(quick=args.quick, arch=args.arch, skip=args.skip,
                  progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    if args.skip and args.json.exists():           # keep the parts not re-run from the last bench
+        previous = json.loads(args.json.read_text())
+        for part in args.skip:
+            if part in previous:
+                result[part] = previous[part]
+        if "throughput" in args.skip and "bandwidth_bytes_per_s" in previous:
+            result["bandwidth_bytes_per_s"] = previous["bandwidth_bytes_per_s"]
     save_json(args.json, result)
     if "throughput" in result or "accuracy" in result:
         chart(result, args.chart)
