@@ -206,6 +206,20 @@ def _boundary_text(scene, model) -> str:
     return "no wall, no dashpot"
 
 
+def _packing_statistics(model, normal_stiffness) -> dict:
+    """Porosity, coordination, rattlers and sizes of realisation 0 (taichigran.disorder)."""
+    from .disorder import statistics
+    from .packing import Packing
+
+    n0, p = model.grains_per_realisation, model.packing
+    keep = np.all(p.contacts < n0, axis=1)
+    first = Packing(xy=p.xy[:n0], radius=p.radius[:n0], contacts=p.contacts[keep],
+                    overlap=p.overlap[keep], box=p.box)
+    stats = statistics(first, normal_stiffness)
+    stats.pop("generation", None)
+    return stats
+
+
 def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     import taichi as ti
 
@@ -236,6 +250,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "arch": solver.arch, "precision": scene.run.precision, "threads": result.threads,
         "grains": model.n, "contacts": model.n_contacts, "realisations": scene.run.realisations,
         "mean_coordination": float(2 * model.n_contacts / model.n),
+        "packing": _packing_statistics(model, mat.normal_stiffness),
         "grain_mass": m0,
         "box": list(packing.box),
         "boundary_grains": int(np.count_nonzero(model.boundary)),
