@@ -112,8 +112,10 @@ class Solver:
             self.nrm.from_numpy(model.normal.astype(_np(precision)))
         self.m = ti.field(real, shape=n)
         self.m.from_numpy(model.mass.astype(_np(precision)))
-        self.h_m = ti.field(real, shape=n)            # dt / m
-        self.h_m.from_numpy((dt / model.mass).astype(_np(precision)))
+        self.h_m = None                # uniform mass: dt / m is a compile-time constant
+        if not uniform_mass:
+            self.h_m = ti.field(real, shape=n)
+            self.h_m.from_numpy((dt / model.mass).astype(_np(precision)))
         if contact_law:
             self.ov = ti.field(real, shape=(n, slots))
             self.ov.from_numpy(model.overlap.astype(_np(precision)))
