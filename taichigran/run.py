@@ -124,18 +124,22 @@ class Simulation:
 def simulate(scene, *, progress: bool = False, threads: int | None = None,
              show: bool = False) -> Simulation:
     """Build and run `scene` without writing anything; `show`: a live window where a display exists."""
-    from .solver import Solver
+    from .solver import Solver, resolve_arch
 
     packing, model, dt, dt_crit, steps, t_model = prepare(scene)
-    if threads is None and scene.run.arch == "cpu":
+    arch = resolve_arch(scene.run.arch)
+    if arch != scene.run.arch:
+        print(f"taichigran: arch {scene.run.arch} is not available here; running on the CPU",
+              file=sys.stderr)
+    if threads is None and arch == "cpu":
         threads = 1 if model.n < ONE_THREAD_BELOW else None
     energy_every = max(1, steps // scene.output.energy_samples)
     fi = scene.output.frame_interval
     frame_every = max(1, int(round(fi / dt))) if fi else 0
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
-                    arch=scene.run.arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
-                    dt_critical=dt_crit, serial=scene.run.arch == "cpu" and threads == 1)
+                    arch=arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
+                    dt_critical=dt_crit, serial=arch == "cpu" and threads == 1)
     view = None
     if show:                               # after the solver: it (re)initialises Taichi
         from .live import LiveView

@@ -47,6 +47,20 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: "int | None"
     return str(ti.lang.impl.current_cfg().arch).split(".")[-1]
 
 
+def resolve_arch(arch: str) -> str:
+    """The arch a run will really use: `arch`, or "cpu" where its backend is missing (Taichi
+    would fall back to the CPU anyway; knowing it first lets small models take the one-thread path)."""
+    if arch == "cpu":
+        return arch
+    import os
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")
+    import taichi as ti
+    from taichi.lang.misc import is_arch_supported
+
+    wanted = {"cuda": [ti.cuda], "vulkan": [ti.vulkan], "gpu": [ti.cuda, ti.vulkan, ti.metal, ti.opengl]}[arch]
+    return arch if any(is_arch_supported(a) for a in wanted) else "cpu"
+
+
 def ricker(t, frequency: float, delay: float):
     """Ricker wavelet r(t) = (1 - 2 a) exp(-a), a = (pi f (t - delay))^2 (dimensionless, peak 1)."""
     a = (np.pi * frequency * (np.asarray(t) - delay)) ** 2
