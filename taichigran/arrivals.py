@@ -43,6 +43,8 @@ def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_min: float = 0
     that reaches half the largest there, refined by a parabola through the three samples around it.
     None where the envelope only rises through the window (no direct wave stands out: in a strongly
     scattering packing the coherent wave has died out and the diffuse peak comes later)."""
+    if t_max is not None and t_max > t[-1]:
+        return None                        # the record ends before the window: no honest pick
     env = envelope(band_pass(t, velocity, frequency))
     first = int(np.searchsorted(t, t_min))
     last = len(t) if t_max is None else min(int(np.searchsorted(t, t_max)), len(t))
@@ -107,6 +109,9 @@ def measure(t, velocity, receiver_xy, source_xy, direction, delay, frequency, eq
             picks.append(pick(t, velocity[i], frequency, delay + dist[i] / v_fast - 0.5 / frequency, t_max))
         if f_max is None or frequency < f_max / 4:
             _xcorr(out, wave, t, velocity, idx, rel, dist)
+        # a pick faster than the lattice's fastest wave is not a direct arrival
+        picks = [p if p is not None and dist[i] / max(p - delay, 1e-300) <= 1.02 * v_fast else None
+                 for p, i in zip(picks, idx)]
         found = np.array([p is not None for p in picks], bool)
         idx = idx[found]
         picks = np.array([p for p in picks if p is not None])

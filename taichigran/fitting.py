@@ -325,14 +325,14 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     box4 = summary.get("box")
     box_ok = isinstance(box4, (list, tuple)) and len(box4) == 4 and all(map(_number, box4))
     if cfg.model == "auto":
-        models = ["free"] if kind == "absorbing" or not box_ok else ["free", "box"]
+        models = ["free"] if kind in ("absorbing", "layer") or not box_ok else ["free", "box"]
     elif cfg.model == "both":
         models = ["free", "box"]
     else:
         models = [cfg.model]
     if "box" in models and not box_ok:
         raise UserError(f"{where}: the box model needs summary.json 'box' = [x0, y0, x1, y1] (m)")
-    if "box" in models and kind == "absorbing":
+    if "box" in models and kind in ("absorbing", "layer"):
         warnings.append("box model fitted to a run with absorbing boundaries")
     primary = "box" if "box" in models else "free"
     origin = np.array(box4[:2], float) if box_ok else np.zeros(2)

@@ -164,6 +164,30 @@ def merge(models: list) -> Model:
                  offsets=np.array(shifts))
 
 
+def _outermost(packing: Packing, edge: int) -> np.ndarray:
+    """Mask of the lattice grains exposed to an edge (0 left, 1 bottom, 2 right, 3 top): the
+    outermost grain of each row for the left and right edges; for the bottom and top, the grains
+    with no grain further out in their column (x = k R) or the two beside it. For a full lattice
+    that is the edge's row of touching grains (and the first grain of each row, both parities, at
+    the sides); where vacancies removed edge grains, the grains behind them take their place."""
+    x, y, r = packing.xy[:, 0], packing.xy[:, 1], float(np.median(packing.radius))
+    sign = 1.0 if edge in (0, 1) else -1.0                      # outermost = smallest x or y
+    if edge in (0, 2):                                          # rows: y = R + j sqrt(3) R
+        line = np.rint(y / (np.sqrt(3) * r)).astype(np.int64)
+        order = np.lexsort((sign * x, line))
+        first = np.ones(len(order), bool)
+        first[1:] = line[order][1:] != line[order][:-1]
+        mask = np.zeros(len(x), bool)
+        mask[order[first]] = True
+        return mask
+    col = np.rint(x / r).astype(np.int64)                       # columns: x = k R
+    col -= col.min() - 1
+    out = np.full(col.max() + 2, np.inf)
+    np.minimum.at(out, col, sign * y)
+    shadow = np.minimum(np.minimum(out[col - 1], out[col]), out[col + 1])
+    return sign * y <= shadow + 1e-6 * r
+
+
 def build(scene, packing: Packing) -> Model:
     if scene.boundary.kind == "layer":     # grains added outside the region (taichigran.layer)
         from . import layer as layer_mod
@@ -224,7 +248,7 @@ def build(scene, packing: Packing) -> Model:
         else:                              # Eq. 11 as printed, on the whole velocity vector
             c_n = c_t = theory.eq11_coefficient(mat.diameter, mat.density, mat.normal_stiffness)
         for e, ax in enumerate(axis_of_edge):
-            outer = gaps[:, e] <= radius * (1 + 1e-3)
+            outer = _outermost(packing, e) if lattice else gaps[:, e] <= radius * (1 + 1e-3)
             damping[outer, ax] += c_n
             damping[outer, 1 - ax] += c_t
             boundary[outer] = 1

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, arrivals, model as model_mod, packing as packing_mod, scene as scene_mod, theory
-from .errors import UserError
+from .errors import SimulationError, UserError
 from .io import save_json, save_npz
 
 # Below this many grains a second thread costs more (waking it) than it saves (MEASURED.md).
@@ -107,6 +107,19 @@ def prepare(scene):
     if scene.run.duration < dt:
         raise UserError(f"{scene.path}: [run] duration: {scene.run.duration:g} s is shorter than one "
                         f"time step ({dt:.3g} s = dt_safety x critical step {dt_crit:.3g} s)")
+    f_max = omega / (2 * math.pi)
+    if scene.source.frequency > f_max:
+        raise UserError(f"{scene.path}: [source] frequency: {scene.source.frequency:g} Hz is above the "
+                        f"highest frequency the packing carries ({f_max:.4g} Hz): nothing would propagate")
+    if 1 / scene.source.frequency < 10 * dt <= 10 * dt_crit:
+        print(f"taichigran: warning: a source period is only {1 / scene.source.frequency / dt:.1f} time "
+              f"steps; lower [run] dt_safety or time_step for a resolved wavelet", file=sys.stderr)
+    if scene.fit is not None:              # what the fit will need, checked before anything runs
+        if len(model.receiver_ids) == 0:
+            raise UserError(f"{scene.path}: [fit] needs at least one [[receivers]] entry")
+        if np.any(model.receiver_ids[model.realisation[model.receiver_ids] == 0] == model.source_id):
+            raise UserError(f"{scene.path}: [fit]: a receiver sits on the source grain (distance 0); "
+                            f"move it at least one grain away")
     steps = int(math.ceil(scene.run.duration / dt))
     return packing, model, dt, dt_crit, steps, time.perf_counter() - t0
 
@@ -153,6 +166,12 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None,
     finally:
         if view is not None:
             view.close()
+    if dt > dt_crit:                       # too few steps to see it grow is no licence to write it
+        what = (f"[run] time_step {dt:.4g} s" if scene.run.time_step
+                else f"[run] dt_safety {scene.run.dt_safety:g}")
+        raise SimulationError(f"{what} is above the critical time step {dt_crit:.4g} s: the run is "
+                              f"unstable even where it has not blown up yet; lower it below "
+                              f"{'the critical step' if scene.run.time_step else '1'}")
     summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
     summary["wall_time"] = {"model": t_model, **result.wall,
                             "simulation_total": time.perf_counter() - t0}
@@ -203,7 +222,7 @@ def _boundary_text(scene, model) -> str:
                    " = sqrt(Kn m) with the disk mass; tangential c / sqrt(3)"))
     if b.kind == "layer":
         return (f"graded damping layer of {b.layer_grains} grains outside the "
-                f"region on every side ({int(np.count_nonzero(model.boundary == 1))} grains added): "
+                f"region on every side ({int(np.count_nonzero((model.boundary == 1) & (model.realisation == 0)))} grains added): "
                 f"mass-proportional gamma = {b.layer_damping:g} sqrt(Kn/m) "
                 f"(d/L)^{b.layer_power:g}, then dashpots c = "
                 f"{model.dashpot_coefficient:.4g} kg/s = sqrt(Kn m) on its outermost grains")
@@ -229,12 +248,17 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
 
     mat, src = scene.material, scene.source
     m0 = float(np.median(model.mass))
-    vp, vs = theory.eq10_speeds(mat.diameter, mat.normal_stiffness, m0)
+    vp, vs = theory.eq10_speeds(mat.diameter, mat.normal_stiffness, m0, mat.shear_stiffness)
     theta = math.atan2(src.direction[1], src.direction[0])
-    gp = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P")
-    gs = theory.group_velocity(src.frequency, theta + math.pi / 2, mat.normal_stiffness, m0,
-                               mat.diameter, "S")
-    gp_dt = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P", dt=dt)
+    nan = {"phase": math.nan, "group": math.nan}
+    if mat.shear_stiffness > 0:            # the dispersion relation here is that of normal springs only
+        gp = gs = gp_dt = nan
+    else:
+        gp = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P")
+        gs = theory.group_velocity(src.frequency, theta + math.pi / 2, mat.normal_stiffness, m0,
+                                   mat.diameter, "S")
+        gp_dt = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter,
+                                      "P", dt=dt)
     first = model.realisation[model.receiver_ids] == 0         # speeds from realisation 0
     rec_xy = packing.xy[model.receiver_ids[first]]
     src_xy = packing.xy[model.source_id]
@@ -259,7 +283,8 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "box": list(packing.box),
         "boundary_grains": int(np.count_nonzero(model.boundary)),
         "boundary_model": _boundary_text(scene, model),
-        "layer_grains_added": int(np.count_nonzero(model.boundary == 1)) if scene.boundary.kind == "layer"
+        "layer_grains_added": int(np.count_nonzero((model.boundary == 1) & (model.realisation == 0)))
+        if scene.boundary.kind == "layer"
         else 0,
         "source_grain": int(model.source_id), "source_xy": src_xy.tolist(),
         "receiver_grains": model.receiver_ids.tolist(),

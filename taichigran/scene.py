@@ -195,7 +195,10 @@ def load(name_or_path: str | Path, overrides: dict | None = None) -> Scene:
         raise UserError(f"{path}: cannot be read ({err})") from None
     for dotted, value in (overrides or {}).items():
         table, key = dotted.split(".")
-        raw.setdefault(table, {})[key] = value
+        if table not in TABLES or not isinstance(raw.setdefault(table, {}), dict):
+            raise UserError(f"--set {dotted}: {table!r} is not a table that --set can change; "
+                            f"tables: {', '.join(TABLES)} (edit [[receivers]] in the scene file)")
+        raw[table][key] = value
     return parse(raw, where=str(path))
 
 
@@ -275,6 +278,7 @@ class _Table:
         return (x, y)
 
 
+TABLES = ("material", "packing", "boundary", "source", "run", "output", "fit")
 TOP_KEYS = ("name", "material", "packing", "boundary", "source", "receivers", "run", "output", "fit")
 
 
@@ -381,6 +385,8 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     if "fit" in raw:
         from .fitting import parse_fit_table  # numpy-only; imported only when a scene asks for a fit
         fit = parse_fit_table(raw["fit"], where)
+        if not receivers:
+            raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
 
     return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
                  receivers=receivers, run=run, output=output, fit=fit, path=where)

@@ -382,13 +382,13 @@ class Solver:
         scale = max(abs(work), 1e-300)
         if not (math.isfinite(kin) and math.isfinite(pot)):
             raise SimulationError(f"non-finite energy at step {n} (t = {n * self.dt:.3e} s); "
-                                  f"the time step is unstable: lower [run] dt_safety")
+                                  f"the time step is unstable: lower [run] dt_safety or time_step")
         s = min(self.dt / self.dt_critical, 0.999) if self.dt_critical else 0.0
         if kin > 1.05 * scale / (1 - s * s) + 1e-30:
             raise SimulationError(
                 f"energy grew without a source at step {n} (t = {n * self.dt:.3e} s): kinetic "
                 f"{kin:.3e} J against source work {work:.3e} J; the time step is unstable: lower "
-                f"[run] dt_safety (now {self.dt:.3e} s)")
+                f"[run] dt_safety or time_step (now {self.dt:.3e} s)")
 
 
 def _np(precision: str):

@@ -17,9 +17,12 @@ def disk_mass(diameter: float, density: float, thickness: float) -> float:
     return density * math.pi * (diameter / 2) ** 2 * thickness
 
 
-def eq10_speeds(diameter: float, k: float, m: float) -> tuple[float, float]:
-    """Eq. 10: long-wavelength vP = D sqrt(9 Kn / 8m), vS = D sqrt(3 Kn / 8m) (m/s)."""
-    return diameter * math.sqrt(9 * k / (8 * m)), diameter * math.sqrt(3 * k / (8 * m))
+def eq10_speeds(diameter: float, k: float, m: float, ks: float = 0.0) -> tuple[float, float]:
+    """Eq. 10: long-wavelength vP = D sqrt(9 Kn / 8m), vS = D sqrt(3 Kn / 8m) (m/s). With tangential
+    springs Ks (and free grain rotation) the lattice stiffens: vP = D sqrt(3 (3 Kn + Ks) / 8m),
+    vS = D sqrt(3 (Kn + Ks) / 8m); Ks = 0 gives Eq. 10."""
+    return (diameter * math.sqrt(3 * (3 * k + ks) / (8 * m)),
+            diameter * math.sqrt(3 * (k + ks) / (8 * m)))
 
 
 def eq11_coefficient(diameter: float, density: float, k: float) -> float:

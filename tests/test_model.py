@@ -98,3 +98,18 @@ def test_realisations_are_written_each_in_its_own_frame(tmp_path):
     assert np.allclose(tr["receiver_grain_xy"], tr["receiver_grain_xy"][0])   # same lattice site
     assert np.allclose(tr["receiver_distance"], tr["receiver_distance"][0])
     assert np.allclose(tr["velocity"], tr["velocity"][0], rtol=0, atol=1e-12 * np.abs(tr["velocity"]).max())
+
+
+def test_absorbing_boundary_follows_vacancies_to_the_outermost_grain():
+    """Where random vacancies remove a row's end grain, the next grain in takes its dashpot."""
+    for vacancies in (0.0, 0.3):
+        s = make_scene(packing={"width": 20e-3, "height": 20e-3, "vacancy_fraction": vacancies, "seed": 2},
+                       source={"position": [10e-3, 10e-3]}, receivers=[{"position": [12e-3, 10e-3]}],
+                       boundary={"kind": "absorbing"})
+        m = model_mod.build(s, packing_mod.build(s.packing, D))
+        x, y = m.packing.xy.T
+        row = np.rint(y / (math.sqrt(3) * D / 2)).astype(int)
+        for r in np.unique(row):
+            ends = np.nonzero(row == r)[0]
+            for end in (ends[np.argmin(x[ends])], ends[np.argmax(x[ends])]):
+                assert m.damping[end, 0] >= m.dashpot_coefficient     # normal dashpot along x

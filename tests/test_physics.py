@@ -88,6 +88,9 @@ def test_time_step_above_critical_blows_up_with_clear_error():
     simulate(make_scene(run={"dt_safety": 0.98}))                      # just below: stable
     with pytest.raises(SimulationError, match="unstable: lower \\[run\\] dt_safety"):
         simulate(make_scene(run={"dt_safety": 1.05}))
+    # too short to blow up visibly, and refused all the same
+    with pytest.raises(SimulationError, match="above the critical time step"):
+        simulate(make_scene(run={"dt_safety": 1.05, "duration": 2e-6}))
 
 
 def test_critical_step_of_lattice_matches_theory():
@@ -143,3 +146,25 @@ def test_no_direct_wave_in_a_scattering_packing_gives_no_speed_rather_than_garba
                               run={"duration": 40e-6}))
     vp, eq10 = sim.summary["measured"]["vp"], sim.summary["theory"]["vp_eq10"]
     assert vp is None or 0.5 * eq10 < vp <= 1.05 * eq10
+
+
+def test_long_wavelength_p_speed_with_shear_springs():
+    """Tangential springs and rotation stiffen the lattice: vP = D sqrt(3 (3 Kn + Ks) / 8m)."""
+    ks = 1.0e9
+    sim = simulate(make_scene(material={"shear_stiffness": ks},
+                              packing={"width": 80e-3, "height": 40e-3}, boundary={"kind": "absorbing"},
+                              source={"frequency": 100e3, "position": [10e-3, 20e-3]},
+                              receivers=[{"position": [25e-3, 20e-3]}, {"position": [40e-3, 20e-3]}],
+                              run={"duration": 60e-6}))
+    expected = theory.eq10_speeds(D, 3e9, sim.summary["grain_mass"], ks)[0]
+    assert sim.summary["theory"]["vp_eq10"] == pytest.approx(expected)
+    assert abs(sim.summary["measured"]["vp_xcorr"] / expected - 1) < 0.02
+    assert sim.summary["theory"]["vp_group_source_frequency"] is None   # not claimed for Ks > 0
+
+
+def test_a_pick_window_past_the_record_gives_no_speed():
+    sim = simulate(make_scene(packing={"width": 30e-3, "height": 10.8e-3}, source={"frequency": 100e3,
+                              "position": [15e-3, 5.4e-3]}, receivers=[{"position": [24e-3, 5.4e-3]}],
+                              run={"duration": 20e-6}))
+    vp = sim.summary["measured"]["vp"]
+    assert vp is None or vp <= 1.02 * sim.summary["theory"]["vp_eq10"]

@@ -41,6 +41,9 @@ def run_cli(tmp_path, text, capsys, name="scene.toml"):
     (GOOD.replace('[packing]', '[boundary]\nkind = "sticky"\n[packing]'), "[boundary] kind: must be one of rigid, absorbing"),
     (GOOD.replace("[[receivers]]\nposition = [8e-3, 3e-3]", "[[receivers]]\nring = { radius = 2e-3, count = 0 }"), "count: must be >= 1"),
     ("name = [unclosed", "not a valid TOML file"),
+    (GOOD.replace('[source]', '[source]\nfrequency = 1e9'), "[source] frequency: 1e+09 Hz is above the highest"),
+    (GOOD.replace("position = [8e-3, 3e-3]", "position = [5e-3, 3e-3]") + '[fit]\nmodel = "free"\n',
+     "[fit]: a receiver sits on the source grain"),
 ])
 def test_bad_scene_one_line_error(tmp_path, capsys, text, needle):
     code, err, out = run_cli(tmp_path, text, capsys)

@@ -14,10 +14,15 @@ D = 0.70e-3
 
 
 def blows_up(dt_safety: float) -> bool:
+    """Run the solver itself (simulate refuses any step above the estimate) for 400 steps."""
+    scene = make_scene(packing={"width": 8e-3, "height": 8e-3}, source={"position": [4e-3, 4e-3]},
+                       receivers=[{"position": [6e-3, 4e-3]}])
+    model = model_mod.build(scene, packing_mod.build(scene.packing, D))
+    dt_crit = 2 / model.omega_max()
+    solver = Solver(model, scene.source, dt=dt_safety * dt_crit, steps=400, dt_critical=dt_crit,
+                    serial=True, threads=1)
     try:
-        simulate(make_scene(packing={"width": 8e-3, "height": 8e-3},
-                            source={"position": [4e-3, 4e-3]}, receivers=[{"position": [6e-3, 4e-3]}],
-                            run={"dt_safety": dt_safety, "duration": 150e-6}))
+        solver.run(energy_every=10)
     except SimulationError:
         return True
     return False
@@ -25,7 +30,7 @@ def blows_up(dt_safety: float) -> bool:
 
 def test_critical_step_estimate_is_within_5_percent_of_the_true_threshold():
     """Bisection on dt_safety (dt = dt_safety x 2 / omega_max of the model's own stiffness)
-    finds where the run really blows up: at 1 to within 5 %."""
+    finds where the run really blows up: at 1 to within 5 %. (A scene above 1 is refused anyway.)"""
     lo, hi = 0.8, 1.3
     assert not blows_up(lo) and blows_up(hi)
     while hi - lo > 0.01:
