@@ -101,9 +101,7 @@ def taichi_throughput(model, scene, *, precision, threads, arch="cpu", K=8, seco
 def numpy_throughput(model, precision, seconds=1.0) -> float:
     """The same step (gather over the neighbour table, leapfrog) in vectorised NumPy."""
     dtype = np.float32 if precision == "f32" else np.float64
-    nb = model.neighbour.copy()
-    empty = nb < 0
-    nb[empty] = np.nonzero(empty)[0]
+    nb = model.neighbour_or_self()
     nrm = model.normal.astype(dtype)
     k, h = dtype(model.k_n), (5e-8 / model.mass).astype(dtype)[:, None]
     u = np.zeros((model.n, 2), dtype)

@@ -76,6 +76,14 @@ class Model:
     def walls(self) -> bool:
         return bool(np.any(self.wall_k > 0))
 
+    def neighbour_or_self(self) -> np.ndarray:
+        """[N, S] int32 neighbour table with empty slots pointing to the grain itself: with the zero
+        normal stored there, an empty slot adds no force and needs no branch in the kernels."""
+        nb = self.neighbour.astype(np.int32)
+        empty = nb < 0
+        nb[empty] = np.nonzero(empty)[0]
+        return nb
+
     def stiffness_matrix(self) -> sp.csr_matrix:
         """Linearised stiffness K (dof: ux, uy per grain, then theta per grain when rotating), so that
         the internal force is -K u and the potential energy 1/2 u.K u."""

@@ -265,7 +265,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
     measured = arrivals.measure(result.t, result.traces[first], rec_xy, src_xy, src.direction, src.delay,
                                 src.frequency, (vp, vs),
                                 box=packing.box if scene.boundary.kind == "rigid" else None,
-                                f_max=theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi))
+                                f_max=1 / (math.pi * dt_crit))    # the model's own omega_max / 2 pi
     e = result.energy
     budget = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
     work = float(np.max(np.abs(e["source_work"]))) if len(e["source_work"]) else 0.0

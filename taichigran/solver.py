@@ -116,10 +116,7 @@ class Solver:
             self.w = ti.field(real, shape=n)
         # --- model (static)
         self.nbr = ti.field(ti.i32, shape=(n, slots))
-        nb = model.neighbour.astype(np.int32)
-        empty = nb < 0                 # padding: the grain itself with a zero normal, so no branch
-        nb[empty] = np.nonzero(empty)[0]
-        self.nbr.from_numpy(nb)
+        self.nbr.from_numpy(model.neighbour_or_self())
         self.nrm = None                # lattice: the normals are compile-time constants
         if not lattice:
             self.nrm = ti.Vector.field(2, real, shape=(n, slots))
