@@ -3,7 +3,7 @@ import copy
 
 import pytest
 
-from taichigran import scene as scene_mod
+from taichigran.config import scene as scene_mod
 
 BASE = {
     "name": "test",

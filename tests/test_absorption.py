@@ -5,13 +5,12 @@ import math
 
 import numpy as np
 import pytest
-
-from taichigran import absorption as A
-from taichigran.cli import main
-from taichigran.run import simulate
-from taichigran.solver import ricker
-
 from conftest import make_scene
+
+from taichigran.cli import main
+from taichigran.pipeline import absorption as A
+from taichigran.pipeline.run_scene import simulate
+from taichigran.physics.wavelet import ricker
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,11 @@
 """The bundled scenes end to end through the CLI (reduced duration), and the run folder they write."""
 import json
-import os
 
 import numpy as np
 import pytest
 
-from taichigran import scene as scene_mod
 from taichigran.cli import main
+from taichigran.config import scene as scene_mod
 
 
 @pytest.mark.parametrize("name", ["rigid.toml", "absorbing.toml"])

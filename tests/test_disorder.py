@@ -1,12 +1,13 @@
 """Disordered packings (taichigran.disorder): targets, equilibrium, determinism, cache, errors, verb."""
 import numpy as np
 import pytest
+from conftest import make_scene
 
-from taichigran import disorder, packing as packing_mod, scene as scene_mod
 from taichigran.cli import main
 from taichigran.errors import UserError
-
-from conftest import make_scene
+from taichigran.geometry import disorder
+from taichigran.geometry import packing as packing_mod
+from taichigran.geometry.build import build_packing
 
 D = 0.7e-3
 
@@ -69,13 +70,13 @@ def test_scene_builds_cached_packing_and_runs(tmp_path):
                        material={"contact_law": "contact"},
                        source={"position": [3e-3, 3e-3]}, receivers=[{"position": [5e-3, 3e-3]}],
                        run={"duration": 5e-6})
-    first = packing_mod.build(scene.packing, D)
+    first = build_packing(scene.packing, D)
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 1 and not first.info.get("cached")
-    second = packing_mod.build(scene.packing, D)
+    second = build_packing(scene.packing, D)
     assert second.info["cached"]
     np.testing.assert_array_equal(first.xy, second.xy)
     np.testing.assert_array_equal(first.overlap, second.overlap)
-    from taichigran.run import simulate
+    from taichigran.pipeline.run_scene import simulate
     sim = simulate(scene)
     assert sim.summary["energy"]["balance_error_relative"] < 1e-9
     assert sim.model.n == first.n
@@ -118,9 +119,9 @@ def test_vacancies_share_the_cached_relaxed_packing(tmp_path):
     base = make_scene(packing={"kind": "random", "width": 5e-3, "height": 5e-3, "radius_spread": 0.2,
                                "target_porosity": 0.14}, source={"position": [2.5e-3, 2.5e-3]},
                       receivers=[{"position": [4e-3, 2.5e-3]}])
-    dense = packing_mod.build(base.packing, D)
+    dense = build_packing(base.packing, D)
     from dataclasses import replace
-    loose = packing_mod.build(replace(base.packing, vacancy_fraction=0.2), D)
+    loose = build_packing(replace(base.packing, vacancy_fraction=0.2), D)
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 1          # one relaxation for both
     assert loose.info["cached"] and loose.info["vacancies_removed"] > 0
     assert loose.n == dense.n - loose.info["vacancies_removed"] - (loose.info["rattlers_removed"]

@@ -3,7 +3,7 @@ source periods, the paper's window normalisation, ring averages."""
 import numpy as np
 import pytest
 
-from taichigran import envelope as env
+from taichigran.analysis import envelope as env
 
 F = 400e3
 DT = 0.05e-6

@@ -7,7 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from taichigran import cli, fitting, rte
+from taichigran import cli
+from taichigran.analysis import fit_run as fitting
+from taichigran.analysis import rte
+from taichigran.config.fit import FitConfig, parse_fit_table
 from taichigran.errors import UserError
 
 L, V, R = 0.7e-3, 1000.0, 7e-3          # m, m/s, m
@@ -103,7 +106,7 @@ def test_single_scattering_regime_flagged():
     noisy = rte.fit(T, samples(R, l=long) * rng.lognormal(0, 0.5, T.size), velocity=V, distance=R,
                     smoothing=SMOOTH)
     assert not noisy.ok or {"single_scattering", "poorly_constrained"} & set(noisy.flags)
-    assert not ("single_scattering" in rte.fit(T, samples(R), velocity=V, distance=R).flags)
+    assert "single_scattering" not in rte.fit(T, samples(R), velocity=V, distance=R).flags
 
 
 def test_no_scattering_runs_to_bound_and_says_so():
@@ -218,13 +221,13 @@ def test_fit_run_rigid_box(tmp_path):
     assert abs(g["mean_free_path"] / L - 1) < 1e-3
     assert g["fits"]["box"]["mean_free_path"] == pytest.approx(L, rel=1e-3)
     assert g["fits"]["free"]["mean_free_path"] < 0.9 * L       # the paper's protocol: biased low
-    free_only = fitting.fit_run(run, model="free", config=fitting.FitConfig(sensitivity=False))
+    free_only = fitting.fit_run(run, model="free", config=FitConfig(sensitivity=False))
     assert free_only["models"] == ["free"] and "sensitivity" not in free_only["groups"][0]
 
 
 def test_fit_run_perfect_lattice_says_no_scattering(tmp_path, capsys):
     run = make_run(tmp_path / "lattice", no_scatter=True, distances=(7e-3,))
-    out = fitting.fit_run(run, config=fitting.FitConfig(sensitivity=False))
+    out = fitting.fit_run(run, config=FitConfig(sensitivity=False))
     g = out["groups"][0]
     assert out["scattering_detected"] is False and g["scattering_detected"] is False
     assert g["mean_free_path"] is None
@@ -245,7 +248,7 @@ def test_fit_run_config_and_overrides(tmp_path):
     out = fitting.fit_run(run, velocity=1000.0)
     assert out["groups"][0]["velocity_source"] == "user"
     # Hilbert envelope of the band-passed velocity: the same l (the band-pass costs 0.2 %)
-    out = fitting.fit_run(run, velocity="group", config=fitting.FitConfig(
+    out = fitting.fit_run(run, velocity="group", config=FitConfig(
         envelope="quadrature", bandpass=True, sensitivity=False))
     assert out["bandpass"] == [200e3, 600e3] and out["envelope"] == "quadrature"
     assert abs(out["groups"][0]["mean_free_path"] / L - 1) < 5e-3
@@ -254,21 +257,21 @@ def test_fit_run_config_and_overrides(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     summary["measured"]["vp"] = 4.55e297                        # a failed pick
     (run / "summary.json").write_text(json.dumps(summary))
-    out = fitting.fit_run(run, config=fitting.FitConfig())
+    out = fitting.fit_run(run, config=FitConfig())
     assert "measured" not in out["velocities_available"]
     assert any("implausible" in w for w in out["warnings"])
 
 
 def test_parse_fit_table():
-    cfg = fitting.parse_fit_table({"model": "both", "velocity": 950, "window": [1e-5, 9e-5],
+    cfg = parse_fit_table({"model": "both", "velocity": 950, "window": [1e-5, 9e-5],
                                    "smoothing": 4, "fit_absorption": True, "envelope": "quadrature",
                                    "bandpass": [2e5, 6e5]}, "scene.toml")
-    assert cfg == fitting.FitConfig(model="both", velocity=950.0, window=(1e-5, 9e-5), smoothing=4.0,
+    assert cfg == FitConfig(model="both", velocity=950.0, window=(1e-5, 9e-5), smoothing=4.0,
                                     fit_absorption=True, envelope="quadrature", bandpass=(2e5, 6e5))
-    assert fitting.parse_fit_table({}, "x") == fitting.FitConfig()
+    assert parse_fit_table({}, "x") == FitConfig()
     # what the scene stores in summary.json (dataclasses.asdict) parses back to the same config
-    assert fitting.parse_fit_table(dataclasses.asdict(cfg), "summary.json") == cfg
-    assert fitting.parse_fit_table(dataclasses.asdict(fitting.FitConfig()), "s") == fitting.FitConfig()
+    assert parse_fit_table(dataclasses.asdict(cfg), "summary.json") == cfg
+    assert parse_fit_table(dataclasses.asdict(FitConfig()), "s") == FitConfig()
     with pytest.raises(AttributeError):
         cfg.model = "free"                                      # frozen
     cases = [({"modle": "box"}, "unknown key 'modle'"), ({"model": "rigid"}, "model"),
@@ -277,7 +280,7 @@ def test_parse_fit_table():
              ({"fit_absorption": 1}, "fit_absorption"), ({"bandpass": [6e5]}, "bandpass")]
     for table, key in cases:
         with pytest.raises(UserError) as err:
-            fitting.parse_fit_table(table, "scenes/rigid.toml")
+            parse_fit_table(table, "scenes/rigid.toml")
         msg = str(err.value)
         assert msg.startswith("scenes/rigid.toml: [fit]") and key in msg and "\n" not in msg
 
@@ -297,7 +300,7 @@ def test_fit_run_user_errors(tmp_path):
 
 
 def test_cli_fit(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(cli, "VERB_MODULES", ("taichigran.rte", "taichigran.fitting"))
+
     run = make_run(tmp_path / "run", distances=(7e-3,), n_per=2, fit_table={"sensitivity": False})
     assert cli.main(["fit", str(run), "--window", "2e-5", "9e-5", "--smoothing", "3"]) == 0
     out = capsys.readouterr().out

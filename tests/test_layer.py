@@ -4,12 +4,15 @@ import math
 
 import numpy as np
 import pytest
-
-from taichigran import layer, model as model_mod, packing as packing_mod
-from taichigran.errors import UserError
-from taichigran.run import simulate
-
 from conftest import make_scene
+
+from taichigran.errors import UserError
+from taichigran.geometry import layer
+from taichigran.geometry import packing as packing_mod
+from taichigran.geometry.build import build_packing
+from taichigran.physics import absorber
+from taichigran.pipeline.run_scene import simulate
+from taichigran.simulation import model as model_mod
 
 D = 0.70e-3
 ROW = math.sqrt(3) / 2 * D
@@ -17,8 +20,8 @@ ROW = math.sqrt(3) / 2 * D
 
 def test_layer_leaves_the_region_where_it_was():
     scene = make_scene(boundary={"kind": "layer", "layer_grains": 5})
-    p = packing_mod.build(scene.packing, D)
-    m = model_mod.build(scene, p)
+    p = build_packing(scene.packing, D)
+    m = model_mod.build_model(scene, p)
     q = m.packing
     n0 = p.n
     assert np.array_equal(q.xy[:n0], p.xy)                       # same index, same position
@@ -41,8 +44,8 @@ def test_layer_leaves_the_region_where_it_was():
 
 def test_region_edge_grains_keep_their_neighbours_and_gain_the_layer():
     scene = make_scene(boundary={"kind": "layer", "layer_grains": 3})
-    p = packing_mod.build(scene.packing, D)
-    q = model_mod.build(scene, p).packing
+    p = build_packing(scene.packing, D)
+    q = model_mod.build_model(scene, p).packing
     assert np.all(q.coordination()[: p.n] == 6)                  # the region is now surrounded
 
 
@@ -67,7 +70,7 @@ def test_layer_energy_budget_closes_and_it_absorbs():
     err = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
     assert np.max(np.abs(err)) / np.max(e["source_work"]) < 1e-9
     assert e["absorbed"][-1] > 0.8 * e["source_work"][-1]
-    assert sim.summary["layer_grains_added"] == sim.model.n - packing_mod.build(sim.scene.packing, D).n
+    assert sim.summary["layer_grains_added"] == sim.model.n - build_packing(sim.scene.packing, D).n
     assert "graded damping layer of 6 grains" in sim.summary["boundary_model"]
 
 
@@ -118,7 +121,7 @@ def test_solver_holds_with_an_absurdly_strong_layer():
 def test_default_layer_follows_the_source_frequency():
     a = make_scene(boundary={"kind": "layer"}).boundary
     b = make_scene(boundary={"kind": "layer"}, source={"frequency": 200e3}).boundary
-    assert a.layer_grains >= layer.MIN_GRAINS and b.layer_grains >= 1.9 * a.layer_grains
+    assert a.layer_grains >= absorber.MIN_GRAINS and b.layer_grains >= 1.9 * a.layer_grains
     assert a.layer_damping == pytest.approx(2 * b.layer_damping)
 
 
@@ -140,8 +143,8 @@ def test_layer_around_a_packing_with_vacancies_is_the_full_lattices():
     holey = make_scene(boundary={"kind": "layer", "layer_grains": 4}, packing={"vacancy_fraction": 0.5})
     models = []
     for scene in (full, holey):
-        p = packing_mod.build(scene.packing, D)
-        m = model_mod.build(scene, p)
+        p = build_packing(scene.packing, D)
+        m = model_mod.build_model(scene, p)
         assert np.array_equal(m.packing.xy[: p.n], p.xy)
         models.append((p, m))
     (p0, m0), (p1, m1) = models

@@ -3,11 +3,12 @@ import math
 
 import numpy as np
 import pytest
-
-from taichigran import model as model_mod, packing as packing_mod
-from taichigran.run import simulate
-
 from conftest import make_scene
+
+from taichigran.geometry import packing as packing_mod
+from taichigran.geometry.build import build_packing
+from taichigran.pipeline.run_scene import simulate
+from taichigran.simulation import model as model_mod
 
 D = 0.70e-3
 
@@ -40,15 +41,15 @@ def test_ring_receivers_start_on_plus_x_and_go_clockwise():
 
 
 def test_boundary_models():
-    rigid = model_mod.build(make_scene(), packing_mod.build(make_scene().packing, D))
+    rigid = model_mod.build_model(make_scene(), build_packing(make_scene().packing, D))
     assert rigid.walls and not rigid.damped
     s = make_scene(boundary={"kind": "absorbing"})
-    absorbing = model_mod.build(s, packing_mod.build(s.packing, D))
+    absorbing = model_mod.build_model(s, build_packing(s.packing, D))
     assert absorbing.damped and not absorbing.walls
     m = absorbing.mass[0]
     assert absorbing.dashpot_coefficient == pytest.approx(math.sqrt(3e9 * m))   # 1749 kg/s
     s = make_scene(boundary={"kind": "absorbing", "dashpot": "eq11"})
-    eq11 = model_mod.build(s, packing_mod.build(s.packing, D))
+    eq11 = model_mod.build_model(s, build_packing(s.packing, D))
     assert eq11.dashpot_coefficient == pytest.approx(37.79, rel=1e-3)           # sqrt(Kn m_sphere)
 
 
@@ -90,7 +91,7 @@ def test_batched_realisations_match_separate_runs():
 
 
 def test_realisations_are_written_each_in_its_own_frame(tmp_path):
-    from taichigran.run import run_scene
+    from taichigran.pipeline.run_scene import run_scene
     scene = make_scene(run={"realisations": 3, "duration": 5e-6})
     run_scene(scene, tmp_path, render=False, fit=False, progress=False)
     tr = np.load(tmp_path / "traces.npz")
@@ -106,7 +107,7 @@ def test_absorbing_boundary_follows_vacancies_to_the_outermost_grain():
         s = make_scene(packing={"width": 20e-3, "height": 20e-3, "vacancy_fraction": vacancies, "seed": 2},
                        source={"position": [10e-3, 10e-3]}, receivers=[{"position": [12e-3, 10e-3]}],
                        boundary={"kind": "absorbing"})
-        m = model_mod.build(s, packing_mod.build(s.packing, D))
+        m = model_mod.build_model(s, build_packing(s.packing, D))
         x, y = m.packing.xy.T
         row = np.rint(y / (math.sqrt(3) * D / 2)).astype(int)
         for r in np.unique(row):

@@ -4,12 +4,12 @@ import math
 
 import numpy as np
 import pytest
-
-from taichigran import theory
-from taichigran.errors import SimulationError
-from taichigran.run import simulate
-
 from conftest import make_scene
+
+from taichigran.errors import SimulationError
+from taichigran.geometry.build import build_packing
+from taichigran.physics import lattice as theory
+from taichigran.pipeline.run_scene import simulate
 
 D = 0.70e-3
 ROW = math.sqrt(3) / 2 * D
@@ -95,10 +95,10 @@ def test_time_step_above_critical_blows_up_with_clear_error():
 
 def test_critical_step_of_lattice_matches_theory():
     """Lanczos estimate of omega_max against sqrt(6 Kn / m) (free lattice, Fig. 2)."""
-    from taichigran import model as model_mod, packing as packing_mod
+    from taichigran.simulation import model as model_mod
     scene = make_scene(packing={"width": 20e-3, "height": 20e-3}, boundary={"kind": "free"})
-    p = packing_mod.build(scene.packing, D)
-    m = model_mod.build(scene, p)
+    p = build_packing(scene.packing, D)
+    m = model_mod.build_model(scene, p)
     assert m.omega_max() == pytest.approx(theory.omega_max(3e9, m.mass[0]), rel=0.01)
 
 

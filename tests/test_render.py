@@ -2,7 +2,6 @@
 
 All headless (no DISPLAY), on synthetic run folders built from a small triangular lattice.
 """
-import argparse
 import importlib.util
 import json
 
@@ -10,9 +9,11 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from taichigran import cli
 from taichigran.errors import UserError
-from taichigran.raster import N_COLOURS, ColourScale, Raster, field_values
-from taichigran.render import load_frames, render_run
+from taichigran.io.runfolder import load_frames
+from taichigran.viz.movie import render_run
+from taichigran.viz.raster import N_COLOURS, ColourScale, Raster, field_values
 
 D = 0.7e-3  # grain diameter (m)
 C = 300.0   # pulse speed of the synthetic wave (m/s)
@@ -198,7 +199,7 @@ def test_broken_run_folders_are_user_errors(tmp_path):
 def test_missing_optional_packages_say_so(tmp_path, monkeypatch, capsys):
     import sys
 
-    from taichigran import render
+    from taichigran.viz import movie as render
 
     run, _ = make_run(tmp_path / "r", nf=3)
     monkeypatch.setattr(render, "have_ffmpeg", lambda: False)
@@ -211,7 +212,7 @@ def test_missing_optional_packages_say_so(tmp_path, monkeypatch, capsys):
 
 
 def test_live_view_without_display(monkeypatch, capsys):
-    from taichigran.render import LiveView
+    from taichigran.viz.live import LiveView
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
@@ -222,7 +223,7 @@ def test_live_view_without_display(monkeypatch, capsys):
 
 def test_vtk_series_reads_back(tmp_path):
     meshio = pytest.importorskip("meshio", reason="meshio not installed: --vtk says how to")
-    from taichigran.vtk import read_pvd
+    from taichigran.io.vtk import read_pvd
 
     run, _ = make_run(tmp_path / "r", nf=4)
     paths = render_run(run, size=48, progress=False, vtk=True, movie=False, snapshot_times=[0.0])
@@ -240,8 +241,7 @@ def test_vtk_series_reads_back(tmp_path):
 
 
 def test_compare_runs_fig4(tmp_path):
-    from taichigran.figures import receiver_one, reflected_arrival
-    from taichigran.render import compare_runs
+    from taichigran.viz.figures import compare_runs, receiver_one, reflected_arrival
 
     rigid, t_wall = make_run(tmp_path / "rigid", nf=6, kind="rigid", reflect=1.0)
     absorbing, _ = make_run(tmp_path / "absorbing", nf=6, kind="absorbing", reflect=0.05)
@@ -259,14 +259,9 @@ def test_compare_runs_fig4(tmp_path):
 
 
 def test_cli_verbs(tmp_path, capsys):
-    from taichigran import render
-
     run, _ = make_run(tmp_path / "r", nf=3)
-    parser = argparse.ArgumentParser()
-    render.add_cli(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(["render", str(run), "--size", "48", "--format", "png", "--quiet",
-                              "--times", "0,1.2e-5"])
-    assert args.func(args) == 0
+    assert cli.main(["render", str(run), "--size", "48", "--format", "png", "--quiet",
+                     "--times", "0,1.2e-5"]) == 0
     out = capsys.readouterr().out.split()
     assert sorted(out) == sorted(str(run / n) for n in
                                  ("snapshot_vmag_0us.png", "snapshot_vmag_12us.png", "movie_vmag.png"))
@@ -277,7 +272,7 @@ import sys
 import numpy as np
 sys.path.insert(0, sys.argv[1])
 from test_render import lattice
-from taichigran.live import LiveView
+from taichigran.viz.live import LiveView
 xy, r, box = lattice()
 view = LiveView.open(box, xy, r, size=200)
 vel = np.zeros((len(xy), 2), np.float32)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from taichigran import cli, rte
+from taichigran import cli
+from taichigran.analysis import rte
 
 L, V = 0.7e-3, 1000.0          # m, m/s
 
@@ -158,7 +159,7 @@ def test_bad_parameters():
 
 
 def test_figure1_and_cli(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(cli, "VERB_MODULES", ("taichigran.rte",))
+
     monkeypatch.chdir(tmp_path)
     assert cli.main(["rte"]) == 0
     assert (tmp_path / "rte.png").stat().st_size > 10_000

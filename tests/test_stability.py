@@ -1,14 +1,14 @@
 """Where methods fail: the time step, f32 precision, strong damping. Each test shows the failure
 and the guard that keeps taichigran from writing garbage."""
 import numpy as np
-import pytest
-
-from taichigran import model as model_mod, packing as packing_mod, theory
-from taichigran.errors import SimulationError
-from taichigran.run import simulate
-from taichigran.solver import Solver
-
 from conftest import make_scene
+
+from taichigran.errors import SimulationError
+from taichigran.geometry.build import build_packing
+from taichigran.physics import lattice as theory
+from taichigran.pipeline.run_scene import simulate
+from taichigran.simulation import model as model_mod
+from taichigran.simulation.solver import Solver
 
 D = 0.70e-3
 
@@ -17,7 +17,7 @@ def blows_up(dt_safety: float) -> bool:
     """Run the solver itself (simulate refuses any step above the estimate) for 400 steps."""
     scene = make_scene(packing={"width": 8e-3, "height": 8e-3}, source={"position": [4e-3, 4e-3]},
                        receivers=[{"position": [6e-3, 4e-3]}])
-    model = model_mod.build(scene, packing_mod.build(scene.packing, D))
+    model = model_mod.build_model(scene, build_packing(scene.packing, D))
     dt_crit = 2 / model.omega_max()
     solver = Solver(model, scene.source, dt=dt_safety * dt_crit, steps=400, dt_critical=dt_crit,
                     serial=True, threads=1)
@@ -89,7 +89,7 @@ def test_explicit_dashpot_fails_where_the_semi_implicit_one_holds():
     assert abs(v_explicit) > 1e10 and abs(v_ours) < 1.0
 
     scene = make_scene(boundary={"kind": "absorbing"}, run={"duration": 20e-6})
-    model = model_mod.build(scene, packing_mod.build(scene.packing, D))
+    model = model_mod.build_model(scene, build_packing(scene.packing, D))
     model.damping *= 1e4                    # c dt / m about 400 on the boundary grains
     dt = 0.1 * 2 / model.omega_max()
     solver = Solver(model, scene.source, dt=dt, steps=400, dt_critical=10 * dt)

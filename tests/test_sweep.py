@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-from taichigran import sweep as sweep_mod
 from taichigran.cli import main
 from taichigran.errors import UserError
+from taichigran.pipeline import sweep as sweep_mod
 
 SCENE = """
 name = "tiny"

@@ -1,0 +1,158 @@
+"""Energy envelopes from receiver velocity traces (paper Section 3.3, Figs. 5(c-d) and 7(b-c)).
+
+The paper's envelope is the energy of the receiver grain against time, normalised by its mean over a
+time window and smoothed. Here:
+
+- `kinetic_energy`: 1/2 m |v|^2 (J, m the grain mass in kg, v in m/s), or |v|^2 (m^2/s^2) without a
+  mass. It oscillates at twice the signal frequency (energy sloshes into the springs).
+- `quadrature_energy`: the same with each velocity component replaced by its analytic signal
+  (Hilbert transform), 1/2 m (|A_x|^2 + |A_y|^2): the oscillation removed, close to kinetic plus
+  potential energy of the grain for a narrow-band signal (twice the mean kinetic energy).
+- `bandpass`: a zero-phase Butterworth band-pass (scipy.signal.sosfiltfilt) around the source
+  frequency, applied to the velocity before either energy.
+- `smooth`: a centred moving average over a number of source periods (the same boxcar that
+  `taichigran.rte.fit` applies to data and model alike).
+- `normalise`: divide by the mean energy in a time window (t0, t1) s, as the paper does.
+- `group_average`: mean over the receivers of a ring or group.
+
+Arrays: velocity [..., nt, 2] (m/s), energy [..., nt]; t [nt] (s) uniform with spacing dt (s).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal
+
+
+def moving_average(x, n):
+    """Centred moving average of n samples (odd) along the last axis; NaN where the window is
+    incomplete. Same length as x."""
+    x = np.asarray(x, float)
+    n = int(n)
+    if n <= 1:
+        return x.copy()
+    if n % 2 == 0:
+        raise ValueError("moving_average needs an odd number of samples")
+    h = n // 2
+    out = np.full(x.shape, np.nan)
+    if x.shape[-1] < n:
+        return out
+    c = np.cumsum(np.concatenate([np.zeros(x.shape[:-1] + (1,)), x], axis=-1), axis=-1)
+    out[..., h:x.shape[-1] - h] = (c[..., n:] - c[..., :-n]) / n
+    return out
+
+
+def smoothing_samples(duration, dt):
+    """Odd number of samples of a moving average of about `duration` s at spacing dt (>= 1)."""
+    if duration is None or duration <= 0:
+        return 1
+    n = max(1, int(round(float(duration) / dt)))
+    return n if n % 2 else n + 1
+
+
+def kinetic_energy(velocity, mass=None):
+    """1/2 m |v|^2 (J) of velocity [..., nt, 2] (m/s); |v|^2 (m^2/s^2) when mass is None."""
+    v = np.asarray(velocity, float)
+    if v.shape[-1] != 2:
+        raise ValueError(f"velocity must be [..., nt, 2], got shape {v.shape}")
+    e = np.sum(v * v, axis=-1)
+    return e if mass is None else 0.5 * float(mass) * e
+
+
+def quadrature_energy(velocity, mass=None):
+    """Envelope energy from the analytic signal of each component (same units as kinetic_energy).
+
+    For v = A cos(w t) this is 1/2 m A^2 at all times, where the kinetic energy swings between 0 and
+    1/2 m A^2.
+    """
+    v = np.asarray(velocity, float)
+    if v.shape[-1] != 2:
+        raise ValueError(f"velocity must be [..., nt, 2], got shape {v.shape}")
+    a = signal.hilbert(v, axis=-2)
+    e = np.sum(np.abs(a) ** 2, axis=-1)
+    return e if mass is None else 0.5 * float(mass) * e
+
+
+def bandpass(velocity, dt, low, high, order=4, axis=-2):
+    """Zero-phase Butterworth band-pass between low and high (Hz) along `axis` (time; default the
+    second-last axis of [..., nt, 2]); dt in s. high at or above Nyquist becomes a high-pass."""
+    nyq = 0.5 / float(dt)
+    low = float(low)
+    high = float(high)
+    if not 0 < low < high:
+        raise ValueError(f"band-pass needs 0 < low < high Hz, got ({low:g}, {high:g})")
+    if low >= nyq:
+        raise ValueError(f"band-pass low corner {low:g} Hz is above the Nyquist frequency {nyq:g} Hz")
+    if high >= 0.99 * nyq:
+        sos = signal.butter(order, low / nyq, btype="highpass", output="sos")
+    else:
+        sos = signal.butter(order, [low / nyq, high / nyq], btype="bandpass", output="sos")
+    x = np.asarray(velocity, float)
+    padlen = min(3 * (2 * len(sos) + 1), x.shape[axis] - 1)
+    return signal.sosfiltfilt(sos, x, axis=axis, padlen=padlen)
+
+
+def source_band(frequency, width=0.5):
+    """The default band around a source frequency f: ((1 - width) f, (1 + width) f) Hz."""
+    return ((1.0 - width) * float(frequency), (1.0 + width) * float(frequency))
+
+
+def envelope(velocity, dt, *, mass=None, quadrature=False, band=None):
+    """Energy envelope [..., nt] of velocity [..., nt, 2] (m/s), sample spacing dt (s).
+
+    band: None, or (low, high) Hz for a zero-phase band-pass first. quadrature: use the analytic
+    signal (`quadrature_energy`) instead of the kinetic energy.
+    """
+    v = np.asarray(velocity, float)
+    if band is not None:
+        v = bandpass(v, dt, band[0], band[1])
+    return quadrature_energy(v, mass) if quadrature else kinetic_energy(v, mass)
+
+
+def smoothing_window(periods, frequency, dt):
+    """Number of samples (odd, >= 1) of a moving average `periods` source periods long."""
+    if periods is None or periods <= 0:
+        return 1
+    return smoothing_samples(float(periods) / float(frequency), dt)
+
+
+def smooth(energy, dt, periods, frequency):
+    """Centred moving average of `periods` source periods (frequency in Hz) along the last axis.
+
+    The window is rounded to an odd number N of samples; the first and last N // 2 samples, where
+    the window is incomplete, are NaN. Returns (smoothed, N).
+    """
+    n = smoothing_window(periods, frequency, dt)
+    return moving_average(energy, n), n
+
+
+def normalise(t, energy, window):
+    """Divide energy [..., nt] by its mean over t0 <= t <= t1 (the paper's time-window normalisation).
+
+    Returns (normalised, scale) with scale [...] the window means. Normalising data and model over the
+    same window only changes the fitted source strength.
+    """
+    t = np.asarray(t, float)
+    e = np.asarray(energy, float)
+    t0, t1 = (float(x) for x in window)
+    sel = (t >= t0) & (t <= t1)
+    if not sel.any():
+        raise ValueError(f"normalisation window ({t0:g}, {t1:g}) s holds no samples")
+    scale = np.nanmean(e[..., sel], axis=-1)
+    if np.any(~(scale > 0)):
+        raise ValueError(f"no energy in the normalisation window ({t0:g}, {t1:g}) s")
+    return e / np.asarray(scale)[..., None], scale
+
+
+def group_average(energy, groups):
+    """Mean of energy [n_receivers, nt] over receivers with equal group index.
+
+    Returns (group_ids [g] sorted, mean [g, nt], members: list of index arrays).
+    """
+    e = np.asarray(energy, float)
+    g = np.asarray(groups).astype(int).ravel()
+    if e.ndim != 2 or e.shape[0] != g.size:
+        raise ValueError(f"energy [n, nt] and groups [n] must match (got {e.shape} and {g.shape})")
+    ids = np.unique(g)
+    members = [np.flatnonzero(g == i) for i in ids]
+    mean = np.stack([e[m].mean(axis=0) for m in members])
+    return ids, mean, members

@@ -1,0 +1,55 @@
+"""The one Taichi initialiser and the choice of arch (cpu, gpu, cuda, vulkan).
+
+Taichi is imported inside these functions, so that modules which only parse, analyse or draw never
+load it. Its start-up lines are kept off stdout, which carries a verb's results.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+
+ARCH_NAMES = ("cpu", "gpu", "cuda", "vulkan")
+
+
+def _taichi():
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")   # keep stdout for our summary
+    import taichi as ti
+
+    return ti
+
+
+def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None = None) -> str:
+    """(Re)initialise Taichi for one run; returns the arch Taichi actually uses."""
+    ti = _taichi()
+    archs = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
+    kwargs = {}
+    if threads is not None:
+        kwargs["cpu_max_num_threads"] = threads
+    fp = ti.f32 if precision == "f32" else ti.f64
+    with contextlib.redirect_stdout(io.StringIO()):                 # "[Taichi] Starting on arch"
+        ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, **kwargs)
+    return str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+
+
+def ensure_taichi(arch: str = "cpu"):
+    """Initialise Taichi on `arch` unless it already runs (then its arch is kept); returns ``ti``."""
+    ti = _taichi()
+    from taichi.lang import impl
+
+    if impl.get_runtime().prog is None:
+        with contextlib.redirect_stdout(io.StringIO()):
+            ti.init(arch=getattr(ti, arch), log_level=ti.WARN)
+    return ti
+
+
+def resolve_arch(arch: str) -> str:
+    """The arch a run will really use: `arch`, or "cpu" where its backend is missing (Taichi
+    would fall back to the CPU anyway; knowing it first lets small models take the one-thread path)."""
+    if arch == "cpu":
+        return arch
+    ti = _taichi()
+    from taichi.lang.misc import is_arch_supported
+
+    wanted = {"cuda": [ti.cuda], "vulkan": [ti.vulkan], "gpu": [ti.cuda, ti.vulkan, ti.metal, ti.opengl]}[arch]
+    return arch if any(is_arch_supported(a) for a in wanted) else "cpu"

@@ -1,0 +1,431 @@
+"""Scene files: TOML, SI units (m, s, kg, N), parsed into frozen dataclasses with every default filled.
+
+A scene names the grains (``[material]``, Table 1 of the paper), how they are packed (``[packing]``),
+the boundary (``[boundary]``), the Ricker point source (``[source]``), the receivers
+(``[[receivers]]``: a point or a ring of ``count`` receivers, Receiver 1 on +x then clockwise as in
+Fig. 3), the run (``[run]``), what is saved (``[output]``) and, optionally, the mean-free-path fit
+(``[fit]``). Unknown keys, wrong types and impossible values raise ``UserError`` with one line that
+names the file, the key and what is allowed. Defaults live here and nowhere else.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from taichigran.config.fit import parse_fit_table
+from taichigran.errors import UserError
+from taichigran.physics import absorber
+
+PACKING_KINDS = ("hexagonal", "jittered", "random")   # jittered, random: taichigran.disorder
+BOUNDARY_KINDS = ("rigid", "absorbing", "layer", "free")
+DASHPOTS = ("matched", "eq11")
+CONTACT_LAWS = ("bonded", "contact")
+WAVELETS = ("ricker",)
+PRECISIONS = ("f32", "f64")
+ARCHS = ("cpu", "gpu", "cuda", "vulkan")
+
+
+@dataclass(frozen=True)
+class Material:
+    """Grains (Table 1). Mass of a disk: m = density * pi * R^2 * thickness."""
+    diameter: float = 0.70e-3          # m
+    density: float = 2650.0            # kg/m^3
+    normal_stiffness: float = 3.0e9    # N/m
+    shear_stiffness: float = 0.0       # N/m; > 0 adds tangential springs and grain rotation
+    thickness: float = 1.0             # m, disk thickness (PFC2D convention)
+    contact_law: str = "bonded"        # bonded: springs that also pull; contact: compression only
+    initial_overlap: float = 1.0e-8    # m, pre-compression of each contact (contact law only)
+
+
+@dataclass(frozen=True)
+class Packing:
+    kind: str = "hexagonal"
+    width: float = 30.0e-3             # m
+    height: float = 10.8e-3            # m
+    vacancy_fraction: float = 0.0      # fraction of grains removed at random
+    seed: int = 1
+    radius_spread: float = 0.0         # jittered, random: radii R (1 + s xi), xi uniform in [-1, 1]
+    target_porosity: float | None = None  # jittered, random: 1 - solid fraction of the generated
+    #                                    packing (default: jittered the lattice's, random 0.15)
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """rigid: walls (grain-wall springs of stiffness Kn) at the packing's outer edges.
+    absorbing: the impedance-matched dashpot of Eq. 11 on the outermost grains.
+    layer: a graded damping layer of `layer_grains` grains added outside width x height
+    (taichigran.layer): gamma = layer_damping sqrt(Kn/m) (d/L)^layer_power, then the matched dashpot.
+    free: nothing."""
+    kind: str = "rigid"
+    dashpot: str = "matched"           # matched: c = sqrt(Kn m) with the disk mass; eq11: as printed
+    layer_grains: int | None = None    # layer only; default from the source frequency (layer.py)
+    layer_damping: float | None = None  # layer only: gamma_max / sqrt(Kn / m); default layer.py
+    layer_power: float = 2.0           # layer only: ramp exponent p
+
+
+@dataclass(frozen=True)
+class Source:
+    """Ricker wavelet force on the grain nearest `position`: F(t) = amplitude r(t - delay) direction."""
+    wavelet: str = "ricker"
+    frequency: float = 400e3           # Hz, centre frequency
+    amplitude: float = 1.0             # N
+    position: tuple = (15.0e-3, 5.4e-3)  # m
+    direction: tuple = (1.0, 0.0)      # unit vector (normalised on parsing)
+    delay: float | None = None         # s; default 1.2 / frequency
+
+
+@dataclass(frozen=True)
+class ReceiverGroup:
+    """Either one point (`position`) or a ring (`center`, `radius`, `count`)."""
+    name: str
+    positions: tuple                   # ((x, y), ...) in m, the requested positions
+    ring: dict | None = None           # {center, radius, count} when given as a ring
+
+
+@dataclass(frozen=True)
+class Run:
+    duration: float = 100e-6           # s
+    dt_safety: float = 0.1             # fraction of the critical time step (README: accuracy)
+    precision: str = "f64"
+    arch: str = "cpu"
+    steps_per_launch: int = 8          # time steps fused into one kernel launch
+    realisations: int = 1              # independent packings (seed, seed + 1, ...) run together
+    time_step: float | None = None     # s; a fixed step instead of dt_safety x the critical step
+
+
+@dataclass(frozen=True)
+class Output:
+    frame_interval: float | None = None   # s between wavefield frames; default duration / 100; 0: none
+    energy_samples: int = 200             # energy budget samples through the run
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    material: Material
+    packing: Packing
+    boundary: Boundary
+    source: Source
+    receivers: tuple                   # (ReceiverGroup, ...)
+    run: Run
+    output: Output
+    fit: Any = None                    # parsed [fit] table (taichigran.fitting), or None
+    path: str | None = None            # where the scene was read from
+
+    def to_dict(self) -> dict:
+        """The resolved scene (all defaults filled), JSON-ready, units in `units`."""
+        d = {
+            "name": self.name,
+            "units": "SI: m, s, kg, N, Hz",
+            "material": dataclasses.asdict(self.material),
+            "packing": dataclasses.asdict(self.packing),
+            "boundary": dataclasses.asdict(self.boundary),
+            "source": dataclasses.asdict(self.source),
+            "receivers": [
+                {"name": g.name, "positions": [list(p) for p in g.positions], "ring": g.ring}
+                for g in self.receivers
+            ],
+            "run": dataclasses.asdict(self.run),
+            "output": dataclasses.asdict(self.output),
+        }
+        d["source"]["position"] = list(self.source.position)
+        d["source"]["direction"] = list(self.source.direction)
+        if self.fit is not None:
+            d["fit"] = dataclasses.asdict(self.fit) if dataclasses.is_dataclass(self.fit) else self.fit
+        return d
+
+
+# ----------------------------------------------------------------------------------------------
+# Finding and reading scene files
+
+
+def bundled_scenes() -> list[str]:
+    return sorted(p.name for p in resources.files("taichigran.scenes").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """A path as given, else ``scenes/NAME`` under the working directory, else a bundled scene."""
+    p = Path(name_or_path)
+    candidates = [p, Path("scenes") / p]
+    if p.suffix != ".toml":
+        candidates += [p.with_suffix(".toml"), Path("scenes") / p.with_suffix(".toml")]
+    for c in candidates:
+        if c.is_file():
+            return c
+    if len(p.parts) == 1:
+        name = p.name if p.suffix == ".toml" else p.name + ".toml"
+        bundled = resources.files("taichigran.scenes") / name
+        if bundled.is_file():
+            with resources.as_file(bundled) as real:
+                return Path(real)
+    raise UserError(f"{name_or_path}: no such scene file (bundled scenes: {', '.join(bundled_scenes())})")
+
+
+def parse_overrides(items) -> dict:
+    """`--set TABLE.KEY=VALUE` items to {"TABLE.KEY": value}, the value in TOML syntax (a bare word
+    is taken as a string)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key.count(".") != 1:
+            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. run.duration=2e-5")
+        try:
+            out[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = value
+    return out
+
+
+def load(name_or_path: str | Path, overrides: dict | None = None) -> Scene:
+    """Read, validate and resolve a scene. `overrides` maps 'table.key' to a value (e.g. from the CLI)."""
+    path = resolve(name_or_path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"{path}: not a valid TOML file ({err})") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise UserError(f"{path}: cannot be read ({err})") from None
+    for dotted, value in (overrides or {}).items():
+        table, key = dotted.split(".")
+        if table not in TABLES or not isinstance(raw.setdefault(table, {}), dict):
+            raise UserError(f"--set {dotted}: {table!r} is not a table that --set can change; "
+                            f"tables: {', '.join(TABLES)} (edit [[receivers]] in the scene file)")
+        raw[table][key] = value
+    return parse(raw, where=str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation
+
+
+class _Table:
+    """Typed access to one TOML table, with messages that name the file and the key."""
+
+    def __init__(self, raw: Any, where: str, table: str, allowed: tuple[str, ...]):
+        self.where, self.table = where, table
+        if not isinstance(raw, dict):
+            self.fail("", f"must be a table, got {type(raw).__name__}")
+        unknown = sorted(set(raw) - set(allowed))
+        if unknown:
+            self.fail(unknown[0], f"unknown key; allowed: {', '.join(allowed)}")
+        self.raw = raw
+
+    def fail(self, key: str, what: str):
+        place = f"[{self.table}] {key}".strip() if self.table else key
+        raise UserError(f"{self.where}: {place}: {what}")
+
+    def number(self, key, default, *, positive=False, nonnegative=False, maximum=None):
+        if key not in self.raw:
+            return default
+        value = self.raw[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            self.fail(key, f"must be a number, got {value!r}")
+        if positive and value <= 0:
+            self.fail(key, f"must be > 0, got {value!r}")
+        if nonnegative and value < 0:
+            self.fail(key, f"must be >= 0, got {value!r}")
+        if maximum is not None and value > maximum:
+            self.fail(key, f"must be <= {maximum}, got {value!r}")
+        return float(value)
+
+    def integer(self, key, default, *, minimum=None):
+        if key not in self.raw:
+            return default
+        value = self.raw[key]
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, f"must be an integer, got {value!r}")
+        if minimum is not None and value < minimum:
+            self.fail(key, f"must be >= {minimum}, got {value!r}")
+        return value
+
+    def choice(self, key, default, allowed):
+        if key not in self.raw:
+            return default
+        value = self.raw[key]
+        if value not in allowed:
+            self.fail(key, f"must be one of {', '.join(allowed)}; got {value!r}")
+        return value
+
+    def string(self, key, default):
+        if key not in self.raw:
+            return default
+        if not isinstance(self.raw[key], str) or not self.raw[key]:
+            self.fail(key, f"must be a non-empty string, got {self.raw[key]!r}")
+        return self.raw[key]
+
+    def vector(self, key, default, *, unit=False):
+        if key not in self.raw:
+            return default
+        value = self.raw[key]
+        if (not isinstance(value, list) or len(value) != 2
+                or any(isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c)
+                       for c in value)):
+            self.fail(key, f"must be a list of two numbers [x, y], got {value!r}")
+        x, y = float(value[0]), float(value[1])
+        if unit:
+            norm = math.hypot(x, y)
+            if norm == 0:
+                self.fail(key, "must not be the zero vector")
+            x, y = x / norm, y / norm
+        return (x, y)
+
+
+TABLES = ("material", "packing", "boundary", "source", "run", "output", "fit")
+TOP_KEYS = ("name", "material", "packing", "boundary", "source", "receivers", "run", "output", "fit")
+
+
+def parse(raw: dict, where: str = "<scene>") -> Scene:
+    top = _Table(raw, where, "", TOP_KEYS)
+    name = top.string("name", Path(where).stem)
+
+    t = _Table(raw.get("material", {}), where, "material", tuple(f.name for f in dataclasses.fields(Material)))
+    d = Material()
+    material = Material(
+        diameter=t.number("diameter", d.diameter, positive=True),
+        density=t.number("density", d.density, positive=True),
+        normal_stiffness=t.number("normal_stiffness", d.normal_stiffness, positive=True),
+        shear_stiffness=t.number("shear_stiffness", d.shear_stiffness, nonnegative=True),
+        thickness=t.number("thickness", d.thickness, positive=True),
+        contact_law=t.choice("contact_law", d.contact_law, CONTACT_LAWS),
+        initial_overlap=t.number("initial_overlap", d.initial_overlap, nonnegative=True),
+    )
+    if material.initial_overlap >= 0.1 * material.diameter:
+        t.fail("initial_overlap", f"must be well below the diameter (< {0.1 * material.diameter:g} m)")
+
+    t = _Table(raw.get("packing", {}), where, "packing", tuple(f.name for f in dataclasses.fields(Packing)))
+    d = Packing()
+    packing = Packing(
+        kind=t.choice("kind", d.kind, PACKING_KINDS),
+        width=t.number("width", d.width, positive=True),
+        height=t.number("height", d.height, positive=True),
+        vacancy_fraction=t.number("vacancy_fraction", d.vacancy_fraction, nonnegative=True, maximum=0.9),
+        seed=t.integer("seed", d.seed, minimum=0),
+        radius_spread=t.number("radius_spread", d.radius_spread, nonnegative=True, maximum=0.5),
+        target_porosity=t.number("target_porosity", d.target_porosity, positive=True, maximum=0.5),
+    )
+    for key, size in (("width", packing.width), ("height", packing.height)):
+        if size < 2 * material.diameter:
+            t.fail(key, f"must hold at least two grains (>= {2 * material.diameter:g} m), got {size:g}")
+    if packing.kind == "hexagonal":
+        for key in ("radius_spread", "target_porosity"):
+            if getattr(packing, key) != getattr(d, key):
+                t.fail(key, 'applies to kind = "jittered" or "random" (hexagonal: use vacancy_fraction)')
+    elif packing.vacancy_fraction > 0 and material.contact_law == "contact":
+        t.fail("vacancy_fraction", f"must be 0 for a relaxed {packing.kind} packing with the contact law "
+                                   "(removing grains unbalances its rest forces); set target_porosity")
+
+    t = _Table(raw.get("boundary", {}), where, "boundary", tuple(f.name for f in dataclasses.fields(Boundary)))
+    d = Boundary()
+    boundary = Boundary(kind=t.choice("kind", d.kind, BOUNDARY_KINDS),
+                        dashpot=t.choice("dashpot", d.dashpot, DASHPOTS),
+                        layer_grains=t.integer("layer_grains", d.layer_grains, minimum=1),
+                        layer_damping=t.number("layer_damping", d.layer_damping, nonnegative=True),
+                        layer_power=t.number("layer_power", d.layer_power, positive=True))
+    if boundary.kind != "layer":
+        for key in ("layer_grains", "layer_damping", "layer_power"):
+            if key in t.raw:
+                t.fail(key, f"applies to kind = \"layer\" only (kind is {boundary.kind!r})")
+    elif packing.kind != "hexagonal":
+        t.fail("kind", f'"layer" continues a triangular lattice: needs [packing] kind = "hexagonal", '
+                       f"got {packing.kind!r}")
+    elif boundary.layer_grains is not None and boundary.layer_grains > 400:
+        t.fail("layer_grains", f"must be <= 400, got {boundary.layer_grains}")
+
+    t = _Table(raw.get("source", {}), where, "source", tuple(f.name for f in dataclasses.fields(Source)))
+    d = Source()
+    centre = (packing.width / 2, packing.height / 2)
+    source = Source(
+        wavelet=t.choice("wavelet", d.wavelet, WAVELETS),
+        frequency=t.number("frequency", d.frequency, positive=True),
+        amplitude=t.number("amplitude", d.amplitude),
+        position=t.vector("position", centre),
+        direction=t.vector("direction", d.direction, unit=True),
+        delay=t.number("delay", None, nonnegative=True),
+    )
+    if source.delay is None:
+        source = dataclasses.replace(source, delay=1.2 / source.frequency)
+    _inside(t, "position", source.position, packing)
+    if boundary.kind == "layer":               # layer defaults depend on the source frequency
+        grains, damping, _ = absorber.resolve(boundary, source.frequency, material)
+        boundary = dataclasses.replace(boundary, layer_grains=grains, layer_damping=damping)
+
+    receivers = _receivers(raw.get("receivers", []), where, packing, source)
+
+    t = _Table(raw.get("run", {}), where, "run", tuple(f.name for f in dataclasses.fields(Run)))
+    d = Run()
+    run = Run(
+        duration=t.number("duration", d.duration, positive=True),
+        dt_safety=t.number("dt_safety", d.dt_safety, positive=True),
+        precision=t.choice("precision", d.precision, PRECISIONS),
+        arch=t.choice("arch", d.arch, ARCHS),
+        steps_per_launch=t.integer("steps_per_launch", d.steps_per_launch, minimum=1),
+        realisations=t.integer("realisations", d.realisations, minimum=1),
+        time_step=t.number("time_step", None, positive=True),
+    )
+    if run.steps_per_launch > 64:
+        t.fail("steps_per_launch", f"must be <= 64 (compile time grows with it), got {run.steps_per_launch}")
+
+    t = _Table(raw.get("output", {}), where, "output", tuple(f.name for f in dataclasses.fields(Output)))
+    d = Output()
+    output = Output(
+        frame_interval=t.number("frame_interval", run.duration / 100, nonnegative=True),
+        energy_samples=t.integer("energy_samples", d.energy_samples, minimum=2),
+    )
+
+    fit = None
+    if "fit" in raw:
+        fit = parse_fit_table(raw["fit"], where)
+        if not receivers:
+            raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
+
+    return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
+                 receivers=receivers, run=run, output=output, fit=fit, path=where)
+
+
+def _inside(t: _Table, key: str, xy, packing: Packing):
+    x, y = xy
+    if not (0.0 <= x <= packing.width and 0.0 <= y <= packing.height):
+        t.fail(key, f"({x:g}, {y:g}) m lies outside the packing [0, {packing.width:g}] x "
+                    f"[0, {packing.height:g}] m")
+
+
+def _receivers(raw, where: str, packing: Packing, source: Source) -> tuple:
+    if isinstance(raw, dict):
+        raw = [raw]
+    if not isinstance(raw, list):
+        raise UserError(f"{where}: receivers: must be an array of tables [[receivers]]")
+    groups = []
+    for k, entry in enumerate(raw):
+        t = _Table(entry, where, f"receivers #{k + 1}", ("name", "position", "ring"))
+        has_pos, has_ring = "position" in entry, "ring" in entry
+        if has_pos == has_ring:
+            t.fail("", "needs exactly one of `position = [x, y]` or a `ring` table")
+        if has_pos:
+            xy = t.vector("position", None)
+            _inside(t, "position", xy, packing)
+            groups.append(ReceiverGroup(name=t.string("name", f"receiver {k + 1}"), positions=(xy,)))
+            continue
+        r = _Table(entry["ring"], where, f"receivers #{k + 1} ring", ("center", "radius", "count"))
+        centre = r.vector("center", source.position)
+        radius = r.number("radius", None, positive=True)
+        if radius is None:
+            r.fail("radius", "is required (m)")
+        count = r.integer("count", 8, minimum=1)
+        # Receiver 1 on +x, then clockwise (Fig. 3)
+        positions = tuple((centre[0] + radius * math.cos(-2 * math.pi * q / count),
+                           centre[1] + radius * math.sin(-2 * math.pi * q / count)) for q in range(count))
+        for xy in positions:
+            _inside(r, "radius", xy, packing)
+        groups.append(ReceiverGroup(name=t.string("name", f"ring {radius * 1e3:g} mm"), positions=positions,
+                                    ring={"center": list(centre), "radius": radius, "count": count}))
+    return tuple(groups)

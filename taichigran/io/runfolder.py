@@ -1,0 +1,58 @@
+"""The run folder (README, "Run folder"): reading its files back, checked, with one-line errors."""
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from taichigran.errors import UserError
+
+FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
+              "receiver_ids", "box")
+TRACE_KEYS = ("t", "velocity", "receiver_grain_xy", "source_xy")
+
+
+def load_npz(path, keys) -> dict:
+    """The arrays ``keys`` of an .npz file as a dict; UserError naming the file if it is missing,
+    unreadable or lacks a key."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise UserError(f"{path.parent}: no such run folder")
+    if not path.is_file():
+        raise UserError(f"{path}: not found (is {path.parent} a finished run folder?)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise UserError(f"{path}: missing array(s) {', '.join(missing)}; "
+                                f"expected {', '.join(keys)}")
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
+        raise UserError(f"{path}: not a readable .npz file ({err})") from None
+
+
+def load_frames(run_dir) -> dict:
+    """frames.npz of ``run_dir``, checked for consistent shapes."""
+    path = Path(run_dir) / "frames.npz"
+    f = load_npz(path, FRAME_KEYS)
+    nf, n = len(f["t"]), len(f["xy"])
+    want = {"velocity": (nf, n, 2), "displacement": (nf, n, 2), "xy": (n, 2), "radius": (n,),
+            "boundary": (n,), "box": (4,)}
+    for k, shape in want.items():
+        if f[k].shape != shape:
+            raise UserError(f"{path}: array {k} has shape {f[k].shape}, expected {shape} "
+                            f"(nf={nf} frames, N={n} grains)")
+    if nf == 0 or n == 0:
+        raise UserError(f"{path}: holds {nf} frames of {n} grains; nothing to draw")
+    return f
+
+
+def load_fit(run_dir) -> dict:
+    """fit.json of ``run_dir`` as written by ``taichigran.analysis.fit_run.fit_run``."""
+    path = Path(run_dir) / "fit.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise UserError(f"{path}: not a readable fit.json ({err})") from None

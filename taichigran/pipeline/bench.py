@@ -1,0 +1,364 @@
+"""`python -m taichigran bench`: speed against accuracy, in figures (not timed tests).
+
+1. Throughput, grain-steps per second, of the triangular lattice of Table 1 grains at N = 1e3 ... 1e6,
+   f32 and f64, on one and on all threads, beside the same step written with vectorised NumPy, all in
+   one run so that the ratios hold on a noisy machine; with the fraction of the memory-bandwidth
+   bound (bytes a grain-step must move / a large copy's bandwidth).
+2. Accuracy of the same step: receiver-trace error against a reference (f64, dt_safety 0.02) and the
+   error of the measured wave speed against the lattice's dispersion relation, for dt_safety 0.05 ...
+   0.95 in f32 and f64; charted as wall time per simulated microsecond against trace error.
+3. The bundled scenes end to end (`python -m taichigran scene`), cold and with Taichi's kernel cache
+   warm, split by phase.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from taichigran.backend import init_taichi
+from taichigran.config import scene as scene_mod
+from taichigran.errors import UserError
+from taichigran.geometry.build import build_packing
+from taichigran.io.atomic import save_figure, save_json
+from taichigran.physics import lattice as theory
+from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
+from taichigran.simulation import model as model_mod
+from taichigran.simulation.solver import Solver
+
+D = 0.70e-3
+ROW = math.sqrt(3) / 2 * D
+
+
+def lattice_scene(width, height, *, precision="f32", boundary="free", frequency=400e3, dt_safety=0.5,
+                  duration=20e-6, receivers=None, arch="cpu", energy_samples=200):
+    cx, cy = width / 2, height / 2
+    raw = {"name": "bench", "packing": {"width": width, "height": height},
+           "boundary": {"kind": boundary},
+           "source": {"frequency": frequency, "position": [cx, cy]},
+           "receivers": receivers or [{"position": [cx + 5e-3, cy]}],
+           "run": {"duration": duration, "dt_safety": dt_safety, "precision": precision, "arch": arch},
+           "output": {"frame_interval": 0.0, "energy_samples": energy_samples}}
+    return scene_mod.parse(raw, where="bench")
+
+
+def square_lattice(n, **kw):
+    side = math.sqrt(n * D * ROW)
+    return lattice_scene(side, side, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Throughput
+
+
+def taichi_throughput(model, scene, *, precision, threads, arch="cpu", K=8, seconds=1.0) -> float:
+    """Grain-steps/s of the fused step, median of three timed blocks after a warm-up launch."""
+    import taichi as ti
+
+
+    per_launch = max(1e-6, model.n * K / 1.5e8)          # rough guess to size the blocks
+    launches = max(2, int(seconds / 3 / per_launch))
+    steps = K * (3 * launches + 3)
+    serial = threads == 1 and arch == "cpu"              # as run.simulate does on one thread
+    solver = Solver(model, scene.source, dt=5e-8, steps=steps, precision=precision, arch=arch,
+                    steps_per_launch=K, threads=threads, serial=serial)
+
+    def advance(n):
+        if serial:
+            solver._advance_serial(n, K * launches)
+            return n + K * launches
+        for _ in range(launches):
+            solver._advance(n)
+            n += K
+        return n
+
+    solver._advance(0)
+    if serial:
+        solver._advance_serial(K, K)
+    ti.sync()
+    rates, n = [], 2 * K
+    for _ in range(3):
+        t0 = time.perf_counter()
+        n = advance(n)
+        ti.sync()
+        rates.append(model.n * K * launches / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+def numpy_throughput(model, precision, seconds=1.0) -> float:
+    """The same step (gather over the neighbour table, leapfrog) in vectorised NumPy."""
+    dtype = np.float32 if precision == "f32" else np.float64
+    nb = model.neighbour_or_self()
+    nrm = model.normal.astype(dtype)
+    k, h = dtype(model.k_n), (5e-8 / model.mass).astype(dtype)[:, None]
+    u = np.zeros((model.n, 2), dtype)
+    v = np.zeros((model.n, 2), dtype)
+    u[model.n // 2] = 1e-10
+
+    def step():
+        du = u[nb] - u[:, None, :]                       # [N, S, 2]
+        s = np.einsum("nsk,nsk->ns", nrm, du)
+        f = k * np.einsum("ns,nsk->nk", s, nrm)
+        v[:] += h * f
+        u[:] += dtype(5e-8) * v
+
+    step()
+    t0, steps = time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds:
+        step()
+        steps += 1
+    return model.n * steps / (time.perf_counter() - t0)
+
+
+def bandwidth() -> dict:
+    """Copy bandwidth (bytes read + written per second) of a 256 MB array, NumPy (one thread) and
+    Taichi (all threads)."""
+    import taichi as ti
+
+
+    a = np.ones(32 * 2 ** 20)                            # 256 MB
+    b = np.empty_like(a)
+    np.copyto(b, a)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        np.copyto(b, a)
+    numpy_bw = 5 * 2 * a.nbytes / (time.perf_counter() - t0)
+    init_taichi("cpu", "f64")
+    x = ti.field(ti.f64, shape=a.size)
+    y = ti.field(ti.f64, shape=a.size)
+
+    @ti.kernel
+    def copy():
+        for i in x:
+            y[i] = x[i]
+
+    copy()
+    ti.sync()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        copy()
+    ti.sync()
+    return {"numpy_1_thread": numpy_bw, "taichi_all_threads": 5 * 2 * a.nbytes / (time.perf_counter() - t0)}
+
+
+def bytes_per_grain_step(model, precision) -> int:
+    """Bytes a fused step must move per grain, neighbours' displacements assumed cached: the
+    neighbour table, own u read and u written (double buffer), v read and written, the receiver slot;
+    plus the stored normals and masses where they are not compile-time constants."""
+    r = 4 if precision == "f32" else 8
+    slots = model.neighbour.shape[1]
+    total = 4 * slots + 2 * r * 2 + 2 * r * 2 + 4
+    if not model.lattice:
+        total += 2 * r * slots
+    if not np.all(model.mass == model.mass[0]):
+        total += r
+    return total
+
+
+def run_throughput(sizes, arch, progress) -> list[dict]:
+
+    rows = []
+    for n in sizes:
+        for precision in ("f32", "f64"):
+            scene = square_lattice(n, precision=precision, arch=arch)
+            model = model_mod.build_model(scene, build_packing(scene.packing, D))
+            row = {"grains": model.n, "precision": precision,
+                   "bytes_per_grain_step": bytes_per_grain_step(model, precision)}
+            thread_options = (1, None) if arch == "cpu" else (None,)
+            for threads in thread_options:
+                key = "taichi_1_thread" if threads == 1 else "taichi_all_threads"
+                row[key] = taichi_throughput(model, scene, precision=precision, threads=threads, arch=arch)
+                progress(f"N = {model.n:>8}, {precision}, {key}: {row[key]:.3g} grain-steps/s")
+            default = 1 if (arch == "cpu" and model.n < ONE_THREAD_BELOW) else None
+            row["taichi_default"] = row["taichi_1_thread" if default == 1 else "taichi_all_threads"]
+            row["numpy"] = numpy_throughput(model, precision, seconds=0.5 if n <= 1e5 else 2.0)
+            row["speedup_vs_numpy"] = row["taichi_default"] / row["numpy"]
+            progress(f"N = {model.n:>8}, {precision}, numpy: {row['numpy']:.3g} grain-steps/s")
+            rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Accuracy
+
+
+REFERENCE_SAFETY = 0.02     # the reference run: f64, dt_safety 0.02
+
+
+def run_accuracy(safeties, arch, progress) -> list[dict]:
+    from scipy.interpolate import CubicSpline
+
+
+    def scene(safety, precision):
+        return lattice_scene(30e-3, 30e-3, precision=precision, boundary="rigid", dt_safety=safety,
+                             duration=30e-6, arch=arch, energy_samples=4,   # time the steps, not I/O
+                             receivers=[{"ring": {"radius": 7e-3, "count": 8}}])
+
+    ref = simulate(scene(REFERENCE_SAFETY, "f64"))
+    spline = CubicSpline(ref.result.t, ref.result.traces, axis=1)
+    m = ref.summary["grain_mass"]
+    group = theory.group_velocity(400e3, 0.0, 3e9, m, D, "P")["group"]
+    rows = []
+    for precision in ("f64", "f32"):
+        for safety in safeties:
+            sim = simulate(scene(safety, precision))
+            r = sim.result
+            truth = spline(r.t)
+            err = np.linalg.norm(r.traces - truth) / np.linalg.norm(truth)
+            env, env_ref = (_energy_envelope(x, r.dt) for x in (r.traces, truth))
+            env_err = np.linalg.norm(env - env_ref) / np.linalg.norm(env_ref)
+            vp = sim.summary["measured"]["vp"]
+            row = {"precision": precision, "dt_safety": safety, "steps": r.steps,
+                   "wall_per_simulated_us": r.wall["time_loop"] / (r.steps * r.dt * 1e6),
+                   "trace_error": float(err), "envelope_error": float(env_err), "vp_measured": vp,
+                   "vp_error_vs_dispersion": vp / group - 1,
+                   "energy_balance_error": sim.summary["energy"]["balance_error_relative"]}
+            progress(f"{precision} dt_safety {safety:.2f}: trace error {err:.2e}, envelope error "
+                     f"{env_err:.2e}, "
+                     f"{row['wall_per_simulated_us'] * 1e3:.2f} ms per simulated us")
+            rows.append(row)
+    return rows
+
+
+def _energy_envelope(traces, dt, frequency=400e3):
+    """|v|^2 smoothed over one source period: the energy envelope an RTE fit compares."""
+    w = max(1, int(round(1 / (frequency * dt))))
+    e = np.sum(traces ** 2, axis=-1)
+    kernel = np.ones(w) / w
+    return np.stack([np.convolve(x, kernel, mode="same") for x in e])
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Bundled scenes end to end
+
+
+def run_scenes(progress) -> list[dict]:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(Path(tmp) / "cache"))
+        for name in ("rigid.toml", "absorbing.toml"):
+            for cache in ("cold", "warm"):
+                out = Path(tmp) / name
+                t0 = time.perf_counter()
+                proc = subprocess.run([sys.executable, "-m", "taichigran", "scene", name, "--out", str(out),
+                                       "--quiet"], capture_output=True, text=True, env=env)
+                wall = time.perf_counter() - t0
+                if proc.returncode != 0:
+                    raise UserError(f"bench: scene {name} failed: {proc.stderr.strip()[-300:]}")
+                phases = json.loads((out / "summary.json").read_text())["wall_time"]
+                rows.append({"scene": name, "cache": cache, "process_wall": wall, "phases": phases})
+                progress(f"{name} ({cache} kernel cache): {wall:.2f} s")
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def chart(result: dict, path: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    ax = axes[0]
+    rows = result.get("throughput", [])
+    for precision, style in (("f32", "-"), ("f64", "--")):
+        sel = [r for r in rows if r["precision"] == precision]
+        if not sel:
+            continue
+        n = [r["grains"] for r in sel]
+        ax.plot(n, [r["taichi_default"] for r in sel], "o" + style, color="C0", label=f"taichigran {precision}")
+        ax.plot(n, [r["numpy"] for r in sel], "s" + style, color="C1", label=f"NumPy {precision}")
+    ax.axhline(2.8e8, color="grey", lw=0.8, ls=":")
+    ax.text(1e3, 2.9e8, "numba parallel, 2 cores (MEASURED.md)", fontsize=7, color="grey")
+    ax.set(xscale="log", yscale="log", xlabel="grains", ylabel="grain-steps / s",
+           title="Throughput (triangular lattice, this machine)")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    for precision, marker in (("f64", "o"), ("f32", "^")):
+        sel = [r for r in result.get("accuracy", []) if r["precision"] == precision]
+        if not sel:
+            continue
+        ax.plot([r["wall_per_simulated_us"] * 1e3 for r in sel], [r["trace_error"] for r in sel],
+                marker + "-", label=precision)
+        for r in sel:
+            ax.annotate(f"{r['dt_safety']:.2f}", (r["wall_per_simulated_us"] * 1e3, r["trace_error"]),
+                        fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set(xscale="log", yscale="log", xlabel="wall time per simulated microsecond (ms)",
+           ylabel=f"receiver-trace error vs f64, dt_safety {REFERENCE_SAFETY}",
+           title="Speed against accuracy (labels: dt_safety)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run(*, quick=False, arch="cpu", skip=(), progress=print) -> dict:
+    sizes = (1_000, 10_000, 100_000) if quick else (1_000, 10_000, 100_000, 1_000_000)
+    safeties = (0.05, 0.25, 0.5, 0.95) if quick else (0.05, 0.1, 0.25, 0.5, 0.75, 0.95)
+    import platform
+    result = {"units": "grain-steps per second; seconds; bytes", "arch": arch, "quick": quick,
+              "machine": {"cpus": os.cpu_count(), "python": platform.python_version()}}
+    if "throughput" not in skip:
+        result["bandwidth_bytes_per_s"] = bandwidth()
+        result["throughput"] = run_throughput(sizes, arch, progress)
+        bw = max(result["bandwidth_bytes_per_s"].values())     # the best copy measured
+        for r in result["throughput"]:
+            r["bandwidth_bound"] = bw / r["bytes_per_grain_step"]
+            r["fraction_of_bound"] = r["taichi_all_threads"] / r["bandwidth_bound"]
+    if "accuracy" not in skip:
+        result["accuracy"] = run_accuracy(safeties, arch, progress)
+    if "scenes" not in skip:
+        result["scenes"] = run_scenes(progress)
+    return result
+
+
+def table(result: dict) -> str:
+    lines = []
+    if "throughput" in result:
+        lines.append(f"{'grains':>9} {'prec':>4} {'1 thread':>10} {'all':>10} {'NumPy':>10} {'x NumPy':>8} "
+                     f"{'B/step':>7} {'of bound':>8}")
+        for r in result["throughput"]:
+            lines.append(f"{r['grains']:>9} {r['precision']:>4} {r['taichi_1_thread']:>10.3g} "
+                         f"{r['taichi_all_threads']:>10.3g} {r['numpy']:>10.3g} {r['speedup_vs_numpy']:>8.1f} "
+                         f"{r['bytes_per_grain_step']:>7} {r['fraction_of_bound']:>8.0%}")
+    if "accuracy" in result:
+        lines.append(f"\n{'prec':>4} {'dt_safety':>9} {'trace err':>10} {'env err':>9} {'vp err':>8} "
+                     f"{'ms/us':>7}")
+        for r in result["accuracy"]:
+            lines.append(f"{r['precision']:>4} {r['dt_safety']:>9.2f} {r['trace_error']:>10.2e} "
+                         f"{r['envelope_error']:>9.2e} "
+                         f"{r['vp_error_vs_dispersion']:>8.1%} {r['wall_per_simulated_us'] * 1e3:>7.2f}")
+    if "scenes" in result:
+        lines.append("")
+        for r in result["scenes"]:
+            ph = ", ".join(f"{k} {v:.2f}" for k, v in r["phases"].items())
+            lines.append(f"{r['scene']:>15} {r['cache']:>5}: {r['process_wall']:.2f} s ({ph})")
+    return "\n".join(lines)
+
+
+def bench_to_files(*, quick=False, arch="cpu", skip=(), json_path=Path("media/bench.json"),
+                   chart_path=Path("media/speed_accuracy.png")) -> str:
+    """Run the benchmarks, write their JSON and chart, return the printed tables. Parts skipped keep
+    their figures from the last JSON."""
+    result = run(quick=quick, arch=arch, skip=skip,
+                 progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    if skip and json_path.exists():           # keep the parts not re-run from the last bench
+        previous = json.loads(json_path.read_text())
+        for part in skip:
+            if part in previous:
+                result[part] = previous[part]
+        if "throughput" in skip and "bandwidth_bytes_per_s" in previous:
+            result["bandwidth_bytes_per_s"] = previous["bandwidth_bytes_per_s"]
+    save_json(json_path, result)
+    if "throughput" in result or "accuracy" in result:
+        chart(result, chart_path)
+    return table(result)

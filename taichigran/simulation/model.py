@@ -1,0 +1,273 @@
+"""The model: everything that does not change during a run, laid out for the kernels (NumPy arrays;
+`solver` copies them into Taichi fields). Built from a scene and its packing.
+
+Per grain i (N grains): `mass` [N] (kg), `inertia` [N] (kg m^2, disks: m R^2 / 2), `radius` [N] (m),
+`wall_k` [N, 2] (N/m, stiffness of the rigid walls a grain touches, along x and y), `damping` [N, 2]
+(kg/s, boundary dashpots along x and y), `boundary` [N] (0 interior, 1 absorbing, 2 rigid wall).
+Per contact slot (i, s), S slots per grain, padded with -1: `neighbour` [N, S], `normal` [N, S, 2]
+(unit vector from i to the neighbour at rest), `overlap` [N, S] (m, rest overlap, contact law only).
+Each contact appears twice, once from each side: forces are gathered per grain, without atomics.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from taichigran.geometry import layer as layer_mod
+from taichigran.geometry.packing import CONTACT_TOLERANCE, Packing
+from taichigran.physics import lattice as theory
+
+
+@dataclass
+class Model:
+    packing: Packing
+    mass: np.ndarray
+    inertia: np.ndarray
+    radius: np.ndarray
+    neighbour: np.ndarray
+    normal: np.ndarray
+    overlap: np.ndarray
+    wall_k: np.ndarray
+    damping: np.ndarray
+    boundary: np.ndarray
+    k_n: float
+    k_s: float
+    contact_law: str
+    source_id: int
+    receiver_ids: np.ndarray
+    dashpot_coefficient: float          # kg/s, normal dashpot of an absorbing boundary grain (0 if none)
+    source_ids: np.ndarray = None       # [n_sources] grains driven by the source (one per realisation)
+    realisation: np.ndarray = None      # [N] which realisation each grain belongs to
+    grains_per_realisation: int = 0
+    lattice: bool = False               # slot s = lattice direction s x 60 degrees (normals known)
+    offsets: np.ndarray = None          # [R, 2] m, where each realisation was moved to (0 for r = 0)
+
+    def __post_init__(self):
+        if self.source_ids is None:
+            self.source_ids = np.array([self.source_id], np.int64)
+        if self.realisation is None:
+            self.realisation = np.zeros(self.n, np.int64)
+        if not self.grains_per_realisation:
+            self.grains_per_realisation = self.n
+        if self.offsets is None:
+            self.offsets = np.zeros((1, 2))
+
+    @property
+    def n(self) -> int:
+        return len(self.mass)
+
+    @property
+    def n_contacts(self) -> int:
+        return len(self.packing.contacts)
+
+    @property
+    def rotation(self) -> bool:
+        """Rotational state exists only when tangential springs do."""
+        return self.k_s > 0
+
+    @property
+    def damped(self) -> bool:
+        return bool(np.any(self.damping > 0))
+
+    @property
+    def walls(self) -> bool:
+        return bool(np.any(self.wall_k > 0))
+
+    def neighbour_or_self(self) -> np.ndarray:
+        """[N, S] int32 neighbour table with empty slots pointing to the grain itself: with the zero
+        normal stored there, an empty slot adds no force and needs no branch in the kernels."""
+        nb = self.neighbour.astype(np.int32)
+        empty = nb < 0
+        nb[empty] = np.nonzero(empty)[0]
+        return nb
+
+    def stiffness_matrix(self) -> sp.csr_matrix:
+        """Linearised stiffness K (dof: ux, uy per grain, then theta per grain when rotating), so that
+        the internal force is -K u and the potential energy 1/2 u.K u."""
+        n, (i, j) = self.n, self.packing.contacts.T
+        d = self.packing.xy[j] - self.packing.xy[i]
+        nrm = d / np.linalg.norm(d, axis=1)[:, None]
+        ndof = 3 * n if self.rotation else 2 * n
+        rows, cols, vals = [], [], []
+
+        def add(g_idx, g_val, k):          # K += k g g^T for the constraint row g
+            for a in range(g_idx.shape[1]):
+                for b in range(g_idx.shape[1]):
+                    rows.append(g_idx[:, a]); cols.append(g_idx[:, b])
+                    vals.append(k * g_val[:, a] * g_val[:, b])
+
+        # normal stretch s = n.(u_j - u_i)
+        idx = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], axis=1)
+        add(idx, np.concatenate([-nrm, nrm], axis=1), self.k_n)
+        if self.rotation:                  # tangential slip t.(u_j - u_i) - R_i th_i - R_j th_j
+            t = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
+            idx = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1, 2 * n + i, 2 * n + j], axis=1)
+            val = np.concatenate([-t, t, -self.radius[i, None], -self.radius[j, None]], axis=1)
+            add(idx, val, self.k_s)
+        diag = np.arange(2 * n)
+        rows.append(diag); cols.append(diag); vals.append(self.wall_k.ravel())
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(ndof, ndof))
+
+    def mass_vector(self) -> np.ndarray:
+        m = np.repeat(self.mass, 2)
+        return np.concatenate([m, self.inertia]) if self.rotation else m
+
+    def omega_max(self) -> float:
+        """Highest angular frequency of the undamped model, from the largest eigenvalue of
+        M^-1/2 K M^-1/2 (Lanczos); the critical time step is 2 / omega_max."""
+        k = self.stiffness_matrix()
+        s = sp.diags(1 / np.sqrt(self.mass_vector()))
+        a = (s @ k @ s).tocsr()
+        if a.shape[0] <= 400:
+            return math.sqrt(max(np.linalg.eigvalsh(a.toarray())[-1], 0.0))
+        try:
+            lam = spla.eigsh(a, k=1, which="LA", tol=1e-3, return_eigenvectors=False,
+                             v0=np.random.default_rng(0).standard_normal(a.shape[0]))[0]
+        except spla.ArpackNoConvergence:   # Gershgorin's bound: safe, slightly pessimistic
+            lam = float(np.max(abs(a).sum(axis=1)))
+        return math.sqrt(max(lam, 0.0))
+
+
+def merge(models: list) -> Model:
+    """Several realisations as one disjoint model, side by side along x (4 D apart), so that one
+    kernel launch advances all of them. Grain indices of realisation r follow those of r - 1."""
+    if len(models) == 1:
+        return models[0]
+    slots = max(m.neighbour.shape[1] for m in models)
+    offsets = np.cumsum([0] + [m.n for m in models[:-1]])
+    shift, xy, shifts = 0.0, [], []
+    for m in models:
+        x0, _, x1, _ = m.packing.box
+        xy.append(m.packing.xy + [shift, 0.0])
+        shifts.append([shift, 0.0])
+        shift += (x1 - x0) + 4 * float(m.radius.max()) * 2
+
+    def pad(a, fill):
+        out = np.full((a.shape[0], slots) + a.shape[2:], fill, a.dtype)
+        out[:, : a.shape[1]] = a
+        return out
+
+    neighbour = np.concatenate([np.where(pad(m.neighbour, -1) >= 0, pad(m.neighbour, -1) + o, -1)
+                                for m, o in zip(models, offsets)]).astype(np.int32)
+    cat = lambda name: np.concatenate([getattr(m, name) for m in models])
+    first = models[0]
+    packing = Packing(xy=np.concatenate(xy), radius=cat("radius"),
+                      contacts=np.concatenate([m.packing.contacts + o for m, o in zip(models, offsets)]),
+                      overlap=np.concatenate([m.packing.overlap for m in models]), box=first.packing.box)
+    return Model(packing=packing, mass=cat("mass"), inertia=cat("inertia"), radius=cat("radius"),
+                 neighbour=neighbour, normal=np.concatenate([pad(m.normal, 0.0) for m in models]),
+                 overlap=np.concatenate([pad(m.overlap, 0.0) for m in models]),
+                 wall_k=cat("wall_k"), damping=cat("damping"), boundary=cat("boundary"),
+                 k_n=first.k_n, k_s=first.k_s, contact_law=first.contact_law,
+                 source_id=first.source_id,
+                 receiver_ids=np.concatenate([m.receiver_ids + o for m, o in zip(models, offsets)]),
+                 dashpot_coefficient=first.dashpot_coefficient,
+                 source_ids=np.array([m.source_id + o for m, o in zip(models, offsets)], np.int64),
+                 realisation=np.concatenate([np.full(m.n, r) for r, m in enumerate(models)]),
+                 grains_per_realisation=first.n, lattice=all(m.lattice for m in models),
+                 offsets=np.array(shifts))
+
+
+def _outermost(packing: Packing, edge: int) -> np.ndarray:
+    """Mask of the lattice grains exposed to an edge (0 left, 1 bottom, 2 right, 3 top): the
+    outermost grain of each row for the left and right edges; for the bottom and top, the grains
+    with no grain further out in their column (x = k R) or the two beside it. For a full lattice
+    that is the edge's row of touching grains (and the first grain of each row, both parities, at
+    the sides); where vacancies removed edge grains, the grains behind them take their place."""
+    x, y, r = packing.xy[:, 0], packing.xy[:, 1], float(np.median(packing.radius))
+    sign = 1.0 if edge in (0, 1) else -1.0                      # outermost = smallest x or y
+    if edge in (0, 2):                                          # rows: y = R + j sqrt(3) R
+        line = np.rint(y / (np.sqrt(3) * r)).astype(np.int64)
+        order = np.lexsort((sign * x, line))
+        first = np.ones(len(order), bool)
+        first[1:] = line[order][1:] != line[order][:-1]
+        mask = np.zeros(len(x), bool)
+        mask[order[first]] = True
+        return mask
+    col = np.rint(x / r).astype(np.int64)                       # columns: x = k R
+    col -= col.min() - 1
+    out = np.full(col.max() + 2, np.inf)
+    np.minimum.at(out, col, sign * y)
+    shadow = np.minimum(np.minimum(out[col - 1], out[col]), out[col + 1])
+    return sign * y <= shadow + 1e-6 * r
+
+
+def build_model(scene, packing: Packing) -> Model:
+    if scene.boundary.kind == "layer":     # grains added outside the region (taichigran.layer)
+        layer_ext = layer_mod.extend(packing, scene.boundary.layer_grains, scene.material.diameter,
+                                     region=(scene.packing.width, scene.packing.height))
+        packing = layer_ext.packing
+    mat, n = scene.material, packing.n
+    thickness = mat.thickness
+    radius = packing.radius
+    mass = mat.density * np.pi * radius ** 2 * thickness
+    inertia = 0.5 * mass * radius ** 2
+
+    # neighbour table: each contact from both sides
+    i, j = packing.contacts.T
+    both_i = np.concatenate([i, j])
+    both_j = np.concatenate([j, i])
+    both_ov = np.concatenate([packing.overlap, packing.overlap])
+    order = np.argsort(both_i, kind="stable")
+    both_i, both_j, both_ov = both_i[order], both_j[order], both_ov[order]
+    counts = np.bincount(both_i, minlength=n)
+    slots = max(int(counts.max()) if len(counts) else 0, 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(both_i)) - start[both_i]
+    # a triangular lattice (with vacancies or not): slot s holds the neighbour in direction s x 60
+    # degrees, so the kernels know every normal at compile time and read none from memory
+    d = packing.xy[both_j] - packing.xy[both_i]
+    angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
+    code = np.mod(np.rint(angle), 6).astype(np.int64)
+    lattice = bool(len(code)) and np.allclose(angle, np.rint(angle), atol=1e-9, rtol=0) \
+        and len(np.unique(both_i * 6 + code)) == len(code)
+    if lattice:
+        slots, slot = 6, code
+    neighbour = np.full((n, slots), -1, np.int32)
+    normal = np.zeros((n, slots, 2))
+    overlap = np.zeros((n, slots))
+    neighbour[both_i, slot] = both_j
+    normal[both_i, slot] = d / np.linalg.norm(d, axis=1)[:, None]
+    overlap[both_i, slot] = both_ov + (mat.initial_overlap if mat.contact_law == "contact" else 0.0)
+
+    # boundaries: gaps to the left, bottom, right, top edges of the box
+    gaps = packing.edge_gaps()
+    wall_k = np.zeros((n, 2))
+    damping = np.zeros((n, 2))
+    boundary = np.zeros(n, np.int8)
+    axis_of_edge = (0, 1, 0, 1)            # the normal of the left/right edges is x, of bottom/top y
+    c_n = 0.0
+    kind = scene.boundary.kind
+    if kind == "rigid":                    # walls: grain-wall springs Kn on the grains touching them
+        for e, ax in enumerate(axis_of_edge):
+            touch = gaps[:, e] <= CONTACT_TOLERANCE * radius
+            wall_k[touch, ax] += mat.normal_stiffness
+            boundary[touch] = 2
+    elif kind == "absorbing":              # Eq. 11 dashpots on the outermost grains of every row/column
+        m0 = float(np.median(mass))
+        if scene.boundary.dashpot == "matched":
+            c_n = theory.matched_coefficient(mat.normal_stiffness, m0)
+            c_t = c_n / math.sqrt(3)       # Lysmer-Kuhlemeyer: tangential/normal = vS/vP
+        else:                              # Eq. 11 as printed, on the whole velocity vector
+            c_n = c_t = theory.eq11_coefficient(mat.diameter, mat.density, mat.normal_stiffness)
+        for e, ax in enumerate(axis_of_edge):
+            outer = _outermost(packing, e) if lattice else gaps[:, e] <= radius * (1 + 1e-3)
+            damping[outer, ax] += c_n
+            damping[outer, 1 - ax] += c_t
+            boundary[outer] = 1
+    elif kind == "layer":                  # graded mass-proportional damping, matched dashpot at its end
+        damping, boundary, c_n = layer_mod.damping(layer_ext, mass, mat.normal_stiffness,
+                                                   scene.boundary.layer_damping, scene.boundary.layer_power)
+
+    source_id = packing.nearest(scene.source.position)
+    receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)
+    return Model(packing=packing, mass=mass, inertia=inertia, radius=radius, neighbour=neighbour,
+                 normal=normal, overlap=overlap, wall_k=wall_k, damping=damping, boundary=boundary,
+                 k_n=mat.normal_stiffness, k_s=mat.shear_stiffness, contact_law=mat.contact_law,
+                 source_id=source_id, receiver_ids=receiver_ids, dashpot_coefficient=c_n,
+                 lattice=lattice)
