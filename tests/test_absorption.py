@@ -8,9 +8,10 @@ import pytest
 from conftest import make_scene
 
 from taichigran.cli import main
+from taichigran.physics.wavelet import ricker
 from taichigran.pipeline import absorption as A
 from taichigran.pipeline.run_scene import simulate
-from taichigran.physics.wavelet import ricker
+from taichigran.simulation.reference import integrate
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +78,8 @@ def test_bloch_sides_give_what_a_wide_real_strip_gives():
 
 
 def test_numpy_stepping_is_the_solvers():
-    """`integrate` (used by the plane-wave measurement) against the Taichi solver, with a layer."""
+    """The NumPy reference stepper (used by the plane-wave measurement) against the Taichi solver,
+    with a layer."""
     sim = simulate(make_scene(boundary={"kind": "layer", "layer_grains": 3}, run={"duration": 10e-6}))
     m, res, src = sim.model, sim.result, sim.scene.source
     amp = np.asarray(src.direction) * src.amplitude
@@ -87,8 +89,8 @@ def test_numpy_stepping_is_the_solvers():
         f[2 * m.source_id: 2 * m.source_id + 2] = amp * ricker(n * res.dt, src.frequency, src.delay)
         return f
 
-    rec, _ = A.integrate(m.stiffness_matrix(), m.mass, m.damping, m.wall_k, res.dt, res.steps,
-                         record=range(res.steps), force=force)
+    rec, _ = integrate(m.stiffness_matrix(), m.mass, m.damping, m.wall_k, res.dt, res.steps,
+                       record=range(res.steps), force=force)
     trace = np.array([rec[n][1][m.receiver_ids[0]] for n in range(res.steps)])
     ref = res.traces[0]
     assert np.max(np.abs(trace - ref)) < 1e-9 * np.max(np.abs(ref))

@@ -50,6 +50,7 @@ from taichigran.physics import absorber
 from taichigran.physics import lattice as theory
 from taichigran.pipeline.run_scene import simulate
 from taichigran.progress import Progress
+from taichigran.simulation.reference import integrate
 
 KINDS = ("rigid", "dashpot", "eq11", "layer")
 FACES = ("x", "y")
@@ -301,40 +302,6 @@ def strip(face: str, depth: float, kind: str, g: Grains, q_t: float = 0.0, *, la
     face_line = ext.inner[0] if face == "x" else ext.inner[1]
     xi = (p.xy[:, 0] if face == "x" else p.xy[:, 1]) - face_line
     return Strip(ext=ext, K=K, K_region=K_region, mass=mass, damping=damping, wall_k=wall_k, xi=xi)
-
-
-def integrate(K, mass, damping, wall_k, dt: float, steps: int, u0=None, v0=None, *, record=(),
-              n_record: int | None = None, force=None):
-    """The solver's scheme in NumPy (complex allowed): per step n,
-        v_{n+1/2} = ((1 - a) v_{n-1/2} + dt/m F_n) / (1 + a),  a = c dt / 2m,  F_n = -K u_n - k_w u_n
-        u_{n+1} = u_n + dt v_{n+1/2}.
-    u0 = u_0, v0 = v_{-1/2} [N, 2] (zero by default); force(n) -> [2N] external force at t_n.
-    Returns {step: (u_n, v_n)} for the steps in `record` ([n_record, 2] each, v_n the mid-step
-    average) and the final (u, v)."""
-    n = len(mass)
-    dtype = complex if np.iscomplexobj(K.data) or np.iscomplexobj(u0) else float
-    u = np.zeros(2 * n, dtype) if u0 is None else np.asarray(u0, dtype).reshape(-1).copy()
-    v = np.zeros(2 * n, dtype) if v0 is None else np.asarray(v0, dtype).reshape(-1).copy()
-    mm = np.repeat(mass, 2)
-    a = damping.reshape(-1) * dt / (2 * mm)
-    h = dt / mm
-    kw = wall_k.reshape(-1)
-    walls = bool(np.any(kw))
-    record = set(record)
-    nr = 2 * (n if n_record is None else n_record)
-    out = {}
-    for step in range(steps):
-        f = -(K @ u)
-        if walls:
-            f -= kw * u
-        if force is not None:
-            f += force(step)
-        v_new = ((1 - a) * v + h * f) / (1 + a)
-        if step in record:
-            out[step] = (u[:nr].reshape(-1, 2).copy(), (0.5 * (v + v_new))[:nr].reshape(-1, 2))
-        v = v_new
-        u += dt * v
-    return out, (u.reshape(-1, 2), v.reshape(-1, 2))
 
 
 def _energy(s: Strip, u: np.ndarray, v: np.ndarray) -> float:
