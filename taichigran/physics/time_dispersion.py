@@ -1,0 +1,151 @@
+"""Exact time-dispersion transforms of the leapfrog scheme (Koene et al. 2018, GJI 213, 169-180;
+derivation in docs/time_dispersion.md).
+
+The solver steps a linear model by u_{n+1} - 2 u_n + u_{n-1} = dt^2 M^-1 (-K u_n + f_n). Every mode then
+responds at the discrete angular frequency w~ exactly as the time-continuous model responds at
+
+    W(w~) = (2 / dt) sin(w~ dt / 2)            (rad/s), w~ in [0, pi / dt] -> W in [0, 2 / dt].
+
+Forward transform (before the run): the source table f_n whose spectrum at w~ is the true source
+spectrum at W(w~). Inverse transform (after the run): the true trace spectrum at w is the recorded one
+at w~(w) = (2 / dt) arcsin(w dt / 2), divided by cos(w~ dt / 2) for the solver's trace (the mean of the
+two half-step velocities). The inverse is band-limited by a smooth taper between the model's highest
+frequency omega_max (above it no mode exists) and 2 / dt (above it the scheme has no W); what the
+true trace holds above 2 / dt, the evanescent response to the source there, is lost.
+
+Units: t, dt, delay in s; w, W, omega_max in rad/s; spectra as dt sum_n x_n exp(-i w t_n) (unit of x
+times s). Traces [..., nt] with the time axis last.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def warped(omega_tilde, dt: float):
+    """W(w~) = (2 / dt) sin(w~ dt / 2): the continuous frequency that the scheme computes at w~."""
+    return 2 / dt * np.sin(np.asarray(omega_tilde) * dt / 2)
+
+
+def unwarped(omega, dt: float):
+    """w~(w) = (2 / dt) arcsin(w dt / 2), the inverse of `warped` for 0 <= w <= 2 / dt."""
+    return 2 / dt * np.arcsin(np.clip(np.asarray(omega) * dt / 2, -1.0, 1.0))
+
+
+def ricker_spectrum(omega, frequency: float, delay: float = 0.0):
+    """Fourier transform of the Ricker r(t - delay) of physics/wavelet.py:
+    R(w) = sqrt(pi) w^2 / (2 b^(3/2)) exp(-w^2 / 4b) exp(-i w delay), b = (pi f)^2 (s)."""
+    w = np.asarray(omega, float)
+    b = (math.pi * frequency) ** 2
+    return math.sqrt(math.pi) * w ** 2 / (2 * b ** 1.5) * np.exp(-w ** 2 / (4 * b) - 1j * w * delay)
+
+
+def band_taper(omega_tilde, dt: float, omega_max: float, start: float = 0.0):
+    """Smooth (C-infinity) step in w~: 1 up to w~(omega_max) + start (pi / dt - w~(omega_max)),
+    0 from pi / dt on."""
+    lo, hi = unwarped(omega_max, dt), math.pi / dt
+    lo += start * (hi - lo)
+    return smooth_step((np.asarray(omega_tilde, float) - lo) / max(hi - lo, 1e-300))
+
+
+def smooth_step(x):
+    """1 for x <= 0, 0 for x >= 1, C-infinity between: e^(-1/(1-x)) / (e^(-1/(1-x)) + e^(-1/x))."""
+    x = np.clip(np.asarray(x, float), 0.0, 1.0)
+    with np.errstate(divide="ignore", over="ignore"):
+        a = np.where(x < 1, np.exp(-1 / np.maximum(1 - x, 1e-300)), 0.0)
+        b = np.where(x > 0, np.exp(-1 / np.maximum(x, 1e-300)), 0.0)
+    return a / (a + b)
+
+
+def dtft(x: np.ndarray, dt: float, omega: np.ndarray, t0: float = 0.0) -> np.ndarray:
+    """X(w) = dt sum_n x_n exp(-i w (t0 + n dt)) at any frequencies w [K] for x [..., nt] (exact):
+    exp(-i w (b B + j) dt) = outer[b] inner[j] over blocks of B samples makes the sum a matrix product."""
+    x = np.asarray(x, float)
+    lead, nt = x.shape[:-1], x.shape[-1]
+    block = max(math.isqrt(nt), 1)
+    nb = -(-nt // block)
+    xb = np.zeros((math.prod(lead), nb * block))
+    xb[:, :nt] = x.reshape(-1, nt)
+    xb = xb.reshape(-1, nb, block)
+    out = np.empty((xb.shape[0], len(omega)), complex)
+    chunk = max(2 ** 22 // (xb.shape[0] * nb), 1)            # bound the [C, nb, K] intermediate
+    for k in range(0, len(omega), chunk):
+        w = omega[k:k + chunk]
+        inner = np.exp(-1j * np.outer(np.arange(block) * dt, w))              # [B, K]
+        outer = np.exp(-1j * np.outer(np.arange(nb) * block * dt + t0, w))    # [nb, K]
+        out[:, k:k + chunk] = np.einsum("cbk,bk->ck", xb @ inner, outer)
+    return dt * out.reshape(lead + (len(omega),))
+
+
+@dataclass(frozen=True)
+class TimeDispersion:
+    """The forward and inverse transform of one run with a Ricker source of centre `frequency` (Hz)
+    and `delay` (s): time step dt (s) and the model's highest angular frequency omega_max (rad/s,
+    below 2 / dt). The run records `extra_steps` steps past the ones kept; `correct` returns those kept."""
+    dt: float
+    omega_max: float
+    frequency: float
+    delay: float
+    taper_start: float = 0.5           # of the band w~(omega_max) .. pi / dt where the inverse taper starts
+    tail_periods: float = 4.0          # source periods recorded past the kept steps, then tapered off
+    pad: int = 8                       # zero-padding factor of the inverse transform
+
+    @property
+    def delay_steps(self) -> int:
+        """n_d: the run's pre-warped wavelet is centred on step n_d = ceil(delay / dt)."""
+        return math.ceil(self.delay / self.dt - 1e-9)
+
+    @property
+    def extra_steps(self) -> int:
+        return self.delay_steps - math.floor(self.delay / self.dt) + math.ceil(
+            self.tail_periods / (self.frequency * self.dt))
+
+    def source_table(self, steps: int) -> np.ndarray:
+        """Forward transform: the pre-warped Ricker f_n [steps] (dimensionless, peak about 1) at
+        t_n = n dt, with spectrum R(W(w~)) exp(-i w~ n_d dt), R that of the zero-delay Ricker.
+        R(W(w~)) is smooth and periodic in w~ and n_d is whole, so f_n needs no taper; f_n for n < 0
+        is dropped (its size: docs/time_dispersion.md)."""
+        n_fft = _fft_size(2 * (steps + self.delay_steps))
+        wt = 2 * np.pi * np.fft.rfftfreq(n_fft, self.dt)
+        pulse = np.fft.irfft(ricker_spectrum(warped(wt, self.dt), self.frequency), n_fft) / self.dt
+        return np.roll(pulse, self.delay_steps)[:steps]       # centred on n = 0, moved to n_d
+
+    def correct(self, traces: np.ndarray, steps: int, velocity: str = "mean") -> np.ndarray:
+        """Inverse transform: the time-continuous traces [..., steps] at t_n = n dt from the recorded
+        ones [..., nt], nt = steps + extra_steps. velocity "mean": the solver's trace
+        (v_{n-1/2} + v_{n+1/2}) / 2 at t_n, spectrum cos(w~ dt / 2) V(W); "half": v_{n+1/2} at
+        (n + 1/2) dt, spectrum V(W). Samples past `steps` are tapered off before transforming."""
+        x = np.asarray(traces, float)
+        nt = x.shape[-1]
+        if nt > steps:
+            x = x * smooth_step((np.arange(nt) - steps) / (nt - steps))
+        n_fft = _fft_size(self.pad * nt)
+        w = 2 * np.pi * np.fft.rfftfreq(n_fft, self.dt)
+        wt = unwarped(w, self.dt)
+        taper = np.where(w < 2 / self.dt, band_taper(wt, self.dt, self.omega_max, self.taper_start), 0.0)
+        live = np.nonzero(taper > 0)[0]
+        wt = wt[live]
+        if velocity == "mean":
+            spec = dtft(x, self.dt, wt) / np.cos(wt * self.dt / 2)
+        elif velocity == "half":
+            spec = dtft(x, self.dt, wt, t0=self.dt / 2)
+        else:
+            raise ValueError(f"velocity {velocity!r}: 'mean' or 'half'")
+        full = np.zeros(x.shape[:-1] + (len(w),), complex)
+        full[..., live] = spec * taper[live] * np.exp(1j * (wt * self.delay_steps * self.dt
+                                                            - w[live] * self.delay))
+        return np.fft.irfft(full, n_fft)[..., :steps] / self.dt
+
+
+def _fft_size(n: int) -> int:
+    """The next even 2^a 3^b 5^c at or above n."""
+    best = 2 ** math.ceil(math.log2(max(n, 2)))
+    for p3 in (1, 3, 9, 27):
+        for p5 in (1, 5, 25):
+            m = p3 * p5
+            k = 2 ** max(math.ceil(math.log2(max(n / m, 1))), 1)
+            if k * m >= n:
+                best = min(best, k * m)
+    return best

@@ -1,0 +1,153 @@
+"""The time-dispersion transforms (taichigran/physics/time_dispersion.py, docs/time_dispersion.md)
+against exact time-continuous answers: one oscillator, and a small lattice by its modes (the
+eigendecomposition of M^-1 K, each mode's continuous-time response to the Ricker in closed form)."""
+import math
+
+import numpy as np
+import pytest
+from conftest import make_scene
+from scipy.special import wofz
+
+from taichigran.geometry.build import build_packing
+from taichigran.physics import time_dispersion as td
+from taichigran.physics.wavelet import ricker
+from taichigran.simulation import model as model_mod
+from taichigran.simulation.reference import integrate
+
+F0, DELAY, D = 400e3, 1.2 / 400e3, 0.70e-3
+
+
+def ricker_response(omega, t, frequency, delay):
+    """Velocity [Q, nt] (m/s per N/kg) of x'' + w^2 x = r(t - delay), at rest before the source:
+    v(t) = Re[e^{i w s} J(s)], s = t - delay, J(s) = int_{-inf}^s r(s') e^{-i w s'} ds'. With
+    r = -g'' / 2b, g = exp(-b s^2), b = (pi f)^2: J = -[e^{-i w s} (g' + i w g) - w^2 G(s)] / 2b and
+    G(s) = int_{-inf}^s g e^{-i w s'} ds' through the Faddeeva function w(z) (stable for any s)."""
+    b = (math.pi * frequency) ** 2
+    sb = math.sqrt(b)
+    w = np.asarray(omega, float)[:, None]
+    s = np.broadcast_to(np.asarray(t, float) - delay, (w.shape[0], len(t)))
+    w = np.broadcast_to(w, s.shape)
+    g = np.exp(-b * s ** 2)
+    half = math.sqrt(math.pi) / (2 * sb) * np.exp(-b * s ** 2 - 1j * w * s)
+    G = np.empty(s.shape, complex)
+    late = s >= 0
+    G[late] = (math.sqrt(math.pi / b) * np.exp(-w[late] ** 2 / (4 * b))
+               - half[late] * wofz(1j * sb * s[late] - w[late] / (2 * sb)))
+    G[~late] = half[~late] * wofz(-1j * sb * s[~late] + w[~late] / (2 * sb))
+    J = -(np.exp(-1j * w * s) * (-2 * b * s * g + 1j * w * g) - w ** 2 * G) / (2 * b)
+    return np.real(np.exp(1j * w * s) * J)
+
+
+def lattice(width=16e-3, height=10e-3, grains=(0, 2, 6, 8)):
+    """A rigid box of Table 1 grains, source at the centre along x, receivers `grains` spacings to
+    its right. Returns the model and its modes: omega [Q] (rad/s), and the receivers' x-velocity per
+    unit modal velocity, G [R, Q] (1/kg), so that v_rec(t) = G @ ricker_response(omega, t)."""
+    scene = make_scene(packing={"width": width, "height": height},
+                       source={"position": [width / 2, height / 2]},
+                       receivers=[{"position": [width / 2 + k * D, height / 2]} for k in grains])
+    m = model_mod.build_model(scene, build_packing(scene.packing, D))
+    mass = m.mass_vector()
+    lam, phi = np.linalg.eigh(m.stiffness_matrix().toarray() / np.sqrt(np.outer(mass, mass)))
+    rows = 2 * m.receiver_ids
+    G = phi[rows] / np.sqrt(mass[rows])[:, None] * (phi[2 * m.source_id] / np.sqrt(mass[2 * m.source_id]))
+    return m, np.sqrt(lam), G
+
+
+def leapfrog_traces(m, dt, table):
+    """The solver's scheme (NumPy reference stepper): x-velocity traces [R, nt] (mean of the two
+    half steps at t_n) for the force table[n] along x on the source grain."""
+    n2 = 2 * m.n
+
+    def force(n):
+        f = np.zeros(n2)
+        f[2 * m.source_id] = table[n]
+        return f
+
+    rec, _ = integrate(m.stiffness_matrix(), m.mass, m.damping, np.zeros_like(m.wall_k), dt, len(table),
+                       record=range(len(table)), force=force)
+    return np.array([rec[n][1][m.receiver_ids, 0] for n in range(len(table))]).T
+
+
+def rel(a, b):
+    return np.linalg.norm(a - b, axis=-1) / np.linalg.norm(b, axis=-1)
+
+
+def test_warp_and_its_inverse():
+    dt = 1e-7
+    w = np.linspace(0, 2 / dt, 101)
+    assert np.allclose(td.warped(td.unwarped(w, dt), dt), w, rtol=1e-12, atol=0)
+    assert td.unwarped(2 / dt, dt) == pytest.approx(math.pi / dt)
+    assert np.all(td.unwarped(w[1:], dt) > w[1:])            # the scheme's frequency runs ahead
+
+
+def test_ricker_spectrum_is_the_wavelets():
+    dt = 2e-8
+    t = np.arange(4000) * dt
+    w = 2 * np.pi * np.linspace(0, 2e6, 41)
+    direct = td.dtft(ricker(t, F0, 3 * DELAY), dt, w)
+    assert np.max(abs(direct - td.ricker_spectrum(w, F0, 3 * DELAY))) < 1e-9 * np.max(abs(direct))
+
+
+def test_source_table_has_the_prewarped_spectrum():
+    """Forward transform: the table's spectrum at w~ is the Ricker's at W(w~), delayed by n_d steps."""
+    dt = 0.8 * 2 / 4.176e6
+    t = td.TimeDispersion(dt, 4.176e6, F0, DELAY)
+    table = t.source_table(200)
+    wt = np.linspace(0, math.pi / dt, 57)
+    want = td.ricker_spectrum(td.warped(wt, dt), F0) * np.exp(-1j * wt * t.delay_steps * dt)
+    assert np.max(abs(td.dtft(table, dt, wt) - want)) < 2e-4 * np.max(abs(want))
+    plain = td.dtft(ricker(np.arange(200) * dt, F0, DELAY), dt, wt)
+    assert np.max(abs(plain - want)) > 0.1 * np.max(abs(want))   # not the plain wavelet
+
+
+@pytest.mark.parametrize("velocity", ["mean", "half"])
+def test_one_oscillator_is_exact(velocity):
+    """A mass on a spring at its resonance with the source, w dt = 0.3 (dt_safety 0.15): after 19
+    periods the plain trace is off by a tenth; corrected, it is the continuous answer to round-off.
+    Nothing limits it here: 2 / dt = 2 pi 6.7 f0 leaves no source content above, the delay 2 / f0
+    none before t = 0, and 16 periods of record past the end let the taper there cut nothing."""
+    omega, steps, delay = 2 * math.pi * F0, 400, 2 / F0
+    dt = 0.3 / omega
+    t = td.TimeDispersion(dt, omega, F0, delay, tail_periods=16)
+    n = steps + t.extra_steps
+    u, v, mean, halfstep = 0.0, 0.0, np.zeros(n), np.zeros(n)
+    table = t.source_table(n)
+    for k in range(n):                                         # u'' + w^2 u = f, leapfrog
+        v_new = v + dt * (-omega ** 2 * u + table[k])
+        mean[k], halfstep[k] = 0.5 * (v + v_new), v_new
+        v, u = v_new, u + dt * v_new
+    exact = ricker_response([omega], np.arange(steps) * dt, F0, delay)[0]
+    got = t.correct(mean if velocity == "mean" else halfstep, steps, velocity=velocity)
+    assert rel(got, exact) < 1e-11
+    assert rel(mean[:steps] if velocity == "mean" else halfstep[:steps], exact) > 0.1  # (table: not the Ricker)
+
+
+def test_lattice_traces_match_the_modal_solution():
+    """dt_safety 0.8, 20 us in a rigid box: plain leapfrog traces are wrong by order one; corrected
+    ones match the exact modal solution to 1e-4 six and eight grains from the source."""
+    m, omega, G = lattice()
+    dt = 0.8 * 2 / omega.max()
+    steps = int(20e-6 / dt)
+    t = td.TimeDispersion(dt, omega.max(), F0, DELAY)
+    exact = G @ ricker_response(omega, np.arange(steps) * dt, F0, DELAY)
+    corrected = t.correct(leapfrog_traces(m, dt, t.source_table(steps + t.extra_steps)), steps)
+    plain = leapfrog_traces(m, dt, ricker(np.arange(steps) * dt, F0, DELAY))
+    assert np.all(rel(plain, exact)[2:] > 0.5)
+    assert np.all(rel(corrected, exact)[2:] < 1e-4)
+
+
+def test_what_limits_it_is_the_source_above_two_over_dt():
+    """The scheme represents the source only up to W = 2 / dt; the rest of the true trace, the
+    evanescent response to the Ricker above 2 / dt, is what the corrected trace misses: on the
+    source grain and two grains away the error is that part (within 30 %)."""
+    m, omega, G = lattice(grains=(0, 2))
+    dt = 0.8 * 2 / omega.max()
+    steps = int(20e-6 / dt)
+    t = td.TimeDispersion(dt, omega.max(), F0, DELAY)
+    exact = G @ ricker_response(omega, np.arange(steps) * dt, F0, DELAY)
+    corrected = t.correct(leapfrog_traces(m, dt, t.source_table(steps + t.extra_steps)), steps)
+    w = np.linspace(2 / dt, 12 * omega.max(), 40001)        # no mode up there: a smooth spectrum
+    above = (G @ (1 / (omega[:, None] ** 2 - w ** 2))) * (1j * w * td.ricker_spectrum(w, F0))
+    norm_above = np.sqrt(np.sum(abs(above) ** 2, axis=1) * (w[1] - w[0]) / np.pi)
+    norm_exact = np.linalg.norm(exact, axis=1) * math.sqrt(dt)
+    assert np.allclose(rel(corrected, exact), norm_above / norm_exact, rtol=0.3)
