@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 from conftest import make_scene
-from scipy.special import wofz
 
+from taichigran.analysis.modal import modal_traces, modes, ricker_response
 from taichigran.geometry.build import build_packing
 from taichigran.physics import time_dispersion as td
 from taichigran.physics.wavelet import ricker
@@ -17,40 +17,20 @@ from taichigran.simulation.reference import integrate
 F0, DELAY, D = 400e3, 1.2 / 400e3, 0.70e-3
 
 
-def ricker_response(omega, t, frequency, delay):
-    """Velocity [Q, nt] (m/s per N/kg) of x'' + w^2 x = r(t - delay), at rest before the source:
-    v(t) = Re[e^{i w s} J(s)], s = t - delay, J(s) = int_{-inf}^s r(s') e^{-i w s'} ds'. With
-    r = -g'' / 2b, g = exp(-b s^2), b = (pi f)^2: J = -[e^{-i w s} (g' + i w g) - w^2 G(s)] / 2b and
-    G(s) = int_{-inf}^s g e^{-i w s'} ds' through the Faddeeva function w(z) (stable for any s)."""
-    b = (math.pi * frequency) ** 2
-    sb = math.sqrt(b)
-    w = np.asarray(omega, float)[:, None]
-    s = np.broadcast_to(np.asarray(t, float) - delay, (w.shape[0], len(t)))
-    w = np.broadcast_to(w, s.shape)
-    g = np.exp(-b * s ** 2)
-    half = math.sqrt(math.pi) / (2 * sb) * np.exp(-b * s ** 2 - 1j * w * s)
-    G = np.empty(s.shape, complex)
-    late = s >= 0
-    G[late] = (math.sqrt(math.pi / b) * np.exp(-w[late] ** 2 / (4 * b))
-               - half[late] * wofz(1j * sb * s[late] - w[late] / (2 * sb)))
-    G[~late] = half[~late] * wofz(-1j * sb * s[~late] + w[~late] / (2 * sb))
-    J = -(np.exp(-1j * w * s) * (-2 * b * s * g + 1j * w * g) - w ** 2 * G) / (2 * b)
-    return np.real(np.exp(1j * w * s) * J)
-
-
 def lattice(width=16e-3, height=10e-3, grains=(0, 2, 6, 8)):
     """A rigid box of Table 1 grains, source at the centre along x, receivers `grains` spacings to
-    its right. Returns the model and its modes: omega [Q] (rad/s), and the receivers' x-velocity per
-    unit modal velocity, G [R, Q] (1/kg), so that v_rec(t) = G @ ricker_response(omega, t)."""
+    its right. Returns the model, its highest frequency (rad/s) and exact(t, delay): the receivers'
+    x velocity [R, nt] of the time-continuous model by its modes (taichigran.analysis.modal)."""
     scene = make_scene(packing={"width": width, "height": height},
                        source={"position": [width / 2, height / 2]},
                        receivers=[{"position": [width / 2 + k * D, height / 2]} for k in grains])
     m = model_mod.build_model(scene, build_packing(scene.packing, D))
-    mass = m.mass_vector()
-    lam, phi = np.linalg.eigh(m.stiffness_matrix().toarray() / np.sqrt(np.outer(mass, mass)))
-    rows = 2 * m.receiver_ids
-    G = phi[rows] / np.sqrt(mass[rows])[:, None] * (phi[2 * m.source_id] / np.sqrt(mass[2 * m.source_id]))
-    return m, np.sqrt(lam), G
+    omega, shapes = modes(m.stiffness_matrix(), m.mass_vector())
+
+    def exact(t, delay=DELAY):
+        return modal_traces(omega, shapes, [2 * m.source_id], [1.0], 2 * m.receiver_ids, t, F0, delay)
+
+    return m, omega, shapes, exact
 
 
 def leapfrog_traces(m, dt, table):
@@ -125,11 +105,11 @@ def test_one_oscillator_is_exact(velocity):
 def test_lattice_traces_match_the_modal_solution():
     """dt_safety 0.8, 20 us in a rigid box: plain leapfrog traces are wrong by order one; corrected
     ones match the exact modal solution to 1e-4 six and eight grains from the source."""
-    m, omega, G = lattice()
+    m, omega, _, exact_at = lattice()
     dt = 0.8 * 2 / omega.max()
     steps = int(20e-6 / dt)
     t = td.TimeDispersion(dt, omega.max(), F0, DELAY)
-    exact = G @ ricker_response(omega, np.arange(steps) * dt, F0, DELAY)
+    exact = exact_at(np.arange(steps) * dt)
     corrected = t.correct(leapfrog_traces(m, dt, t.source_table(steps + t.extra_steps)), steps)
     plain = leapfrog_traces(m, dt, ricker(np.arange(steps) * dt, F0, DELAY))
     assert np.all(rel(plain, exact)[2:] > 0.5)
@@ -140,14 +120,15 @@ def test_what_limits_it_is_the_source_above_two_over_dt():
     """The scheme represents the source only up to W = 2 / dt; the rest of the true trace, the
     evanescent response to the Ricker above 2 / dt, is what the corrected trace misses: on the
     source grain and two grains away the error is that part (within 30 %)."""
-    m, omega, G = lattice(grains=(0, 2))
+    m, omega, shapes, exact_at = lattice(grains=(0, 2))
     dt = 0.8 * 2 / omega.max()
     steps = int(20e-6 / dt)
     t = td.TimeDispersion(dt, omega.max(), F0, DELAY)
-    exact = G @ ricker_response(omega, np.arange(steps) * dt, F0, DELAY)
+    exact = exact_at(np.arange(steps) * dt)
     corrected = t.correct(leapfrog_traces(m, dt, t.source_table(steps + t.extra_steps)), steps)
     w = np.linspace(2 / dt, 12 * omega.max(), 40001)        # no mode up there: a smooth spectrum
-    above = (G @ (1 / (omega[:, None] ** 2 - w ** 2))) * (1j * w * td.ricker_spectrum(w, F0))
+    gain = shapes[2 * m.receiver_ids] * shapes[2 * m.source_id]           # [R, Q] 1/kg
+    above = (gain @ (1 / (omega[:, None] ** 2 - w ** 2))) * (1j * w * td.ricker_spectrum(w, F0))
     norm_above = np.sqrt(np.sum(abs(above) ** 2, axis=1) * (w[1] - w[0]) / np.pi)
     norm_exact = np.linalg.norm(exact, axis=1) * math.sqrt(dt)
     assert np.allclose(rel(corrected, exact), norm_above / norm_exact, rtol=0.3)
