@@ -1,5 +1,6 @@
-"""`taichigran.absorption`: the plane-wave measurement of each boundary (measured, not assumed), its
-NumPy time stepping against the Taichi solver, the Receiver 1 comparison, and the command line."""
+"""`taichigran.pipeline.absorption`: the plane-wave measurement of each boundary (measured, not assumed),
+its plane waves and Bloch strip (`physics.lattice`, `geometry.strip`), its NumPy time stepping against the
+Taichi solver, the Receiver 1 comparison, and the command line."""
 import json
 import math
 
@@ -8,8 +9,11 @@ import pytest
 from conftest import make_scene
 
 from taichigran.cli import main
+from taichigran.geometry.strip import FACES, TABLE1, plane_wave, strip
+from taichigran.physics.lattice import WAVES
 from taichigran.physics.wavelet import ricker
 from taichigran.pipeline import absorption as A
+from taichigran.pipeline.receiver1 import receiver1
 from taichigran.pipeline.run_scene import simulate
 from taichigran.simulation.reference import integrate
 
@@ -19,7 +23,7 @@ def normal_400():
     """P and S at normal incidence, 400 kHz, both faces where they propagate."""
     kinds = ("dashpot", "eq11", "layer", {"kind": "layer", "label": "layer20", "layer_grains": 20})
     return {(face, wave): A.measure(400e3, 0.0, wave, face, kinds)
-            for face in A.FACES for wave in A.WAVES}
+            for face in FACES for wave in WAVES}
 
 
 def test_rigid_face_reflects_everything(normal_400):
@@ -53,21 +57,36 @@ def test_thicker_layer_absorbs_more_at_low_frequency():
 
 
 def test_oblique_packet_is_bloch_periodic_and_at_the_angle_asked():
-    w = A.plane_wave(300e3, 40.0, "P", "x", A.Grains())
+    w = plane_wave(300e3, 40.0, "P", "x")
     assert math.degrees(math.atan2(w.q[1], -w.q[0])) == pytest.approx(40.0, abs=1e-6)
     assert w.vg[0] < 0                                        # energy travels into the left face
-    assert A.plane_wave(600e3, 0.0, "S", "y", A.Grains()) is None
+    assert plane_wave(600e3, 0.0, "S", "y") is None
+
+
+@pytest.mark.parametrize("face, wave, theta", [("x", "P", 40.0), ("x", "S", 20.0), ("y", "P", 55.0)])
+def test_plane_wave_is_an_eigenmode_of_the_bloch_strip(face, wave, theta):
+    """The Bloch stiffness of the strip against the dynamical matrix: on grains away from the strip's
+    ends, K u = m omega^2 u for the lattice's plane wave u = p exp(i q.x)."""
+    w = plane_wave(300e3, theta, wave, face)
+    tangent = np.array([0.0, 1.0]) if face == "x" else np.array([1.0, 0.0])
+    s = strip(face, 10e-3, "reference", q_t=float(w.q @ tangent))
+    u = np.exp(1j * (s.ext.packing.xy @ w.q))[:, None] * w.p
+    ku = (s.K @ u.reshape(-1)).reshape(-1, 2)
+    inner = (s.xi > 2 * TABLE1.diameter) & (s.xi < s.xi.max() - 2 * TABLE1.diameter)
+    assert inner.sum() > 10
+    np.testing.assert_allclose(ku[inner], s.mass[0] * w.omega ** 2 * u[inner], atol=1e-9 * np.abs(ku).max())
+    assert abs(s.K - s.K.conj().T).max() < 1e-12 * abs(s.K).max()          # Hermitian
 
 
 def test_bloch_sides_give_what_a_wide_real_strip_gives():
     """One lattice period with Bloch sides against 6 periods with plain periodic sides and a real
     wave whose tangential wavenumber fits them (2 pi / 6 periods, about 33 degrees at 300 kHz)."""
-    g, M = A.Grains(), 6
-    q_t = 2 * math.pi / (M * math.sqrt(3) * g.diameter)
+    M = 6
+    q_t = 2 * math.pi / (M * math.sqrt(3) * TABLE1.diameter)
     lo, hi = 1.0, 80.0
     for _ in range(50):                                   # the angle whose q_t fits
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if A.plane_wave(300e3, mid, "P", "x", g).q[1] < q_t else (lo, mid)
+        lo, hi = (mid, hi) if plane_wave(300e3, mid, "P", "x").q[1] < q_t else (lo, mid)
     kinds = ("dashpot", {"kind": "layer", "label": "layer", "layer_grains": 10, "layer_damping": 0.45})
     one = A.measure(300e3, lo, "P", "x", kinds)
     wide = A.measure(300e3, lo, "P", "x", kinds, periods=M, real=True)
@@ -98,7 +117,7 @@ def test_numpy_stepping_is_the_solvers():
 
 def test_receiver1_small_box():
     """The paper's measurement (Fig. 3, Receiver 1) in a small box: layer > dashpot > Eq. 11."""
-    r = A.receiver1(("rigid", "absorbing", "eq11", "layer"), size=12e-3, distance=3e-3, duration=16e-6,
+    r = receiver1(("rigid", "absorbing", "eq11", "layer"), size=12e-3, distance=3e-3, duration=16e-6,
                     layer_grains=8)
     k = r["kinds"]
     assert k["layer"]["absorbed_energy"] > 0.97

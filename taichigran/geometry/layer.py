@@ -1,6 +1,6 @@
 """The graded damping layer (``[boundary] kind = "layer"``): grains added outside the modelled region,
 mass-proportional damping that grows smoothly into the layer, and the matched dashpot on the last
-grains. NumPy only (PHYSICS.md, "The absorbing boundary").
+grains. NumPy only (docs/model.md, 'Graded damping layer'; measured in docs/absorption.md).
 
 The layer continues the triangular lattice of the packing by `grains` columns (spacing D) to the left
 and right and `grains` rows (spacing sqrt(3)/2 D) below and above, corners included. The grains of the
@@ -13,8 +13,9 @@ outermost grains, `grains` on the last ones) and L = `grains`:
     + c = sqrt(Kn m) along the normal, c / sqrt(3) along the tangent on the outermost grains
 
 gamma_max is given in units of sqrt(Kn / m) (`damping`); the defaults follow the source frequency
-(`defaults`: 60 grains and 0.2 for a 400 kHz source with Table 1 grains). The solver integrates the damping semi-implicitly in velocity,
-stable for any gamma; the ramp (p = 2) keeps the reflection off its own gradient small.
+(`physics.absorber.defaults`: 60 grains and 0.2 for a 400 kHz source with Table 1 grains). The solver
+integrates the damping semi-implicitly in velocity, stable for any gamma; the ramp (p = 2) keeps the
+reflection off its own gradient small.
 """
 from __future__ import annotations
 
@@ -24,10 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from taichigran.geometry.packing import Packing, touching_pairs
-from taichigran.physics import lattice as theory
+from taichigran.physics import lattice
 from taichigran.physics.absorber import DEFAULT_DAMPING, DEFAULT_POWER
 
 SIDES = ("left", "bottom", "right", "top")
+
 
 @dataclass(frozen=True)
 class Lattice:
@@ -154,7 +156,7 @@ def damping(ext: Extended, mass: np.ndarray, k_n: float, gamma_max: float = DEFA
     L = max(ext.grains, 1)
     gamma = g_max * np.sum(np.clip(d / L, 0.0, 1.0) ** power, axis=1)
     out = np.repeat((gamma * mass)[:, None], 2, axis=1)
-    c_n = theory.matched_coefficient(k_n, m0)
+    c_n = lattice.matched_coefficient(k_n, m0)
     if end_dashpot:
         gaps = ext.packing.edge_gaps()
         r = ext.packing.radius

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import math
 
-from taichigran.physics import lattice as theory
+from taichigran.physics import lattice
 
-# Defaults, from the plane-wave measurements (`python -m taichigran absorption`, README "Absorbing
-# boundaries"): the layer is designed for the lowest frequency of a Ricker source's band, f0 / 4
+# Defaults, from the plane-wave measurements (`python -m taichigran absorption`, docs/absorption.md):
+# the layer is designed for the lowest frequency of a Ricker source's band, f0 / 4
 # (2.5 % of the peak spectral energy density), where a mass-proportional layer reflects most (its
 # reflection falls as (layer thickness / wavelength)^-2). With Table 1 grains and f0 = 400 kHz this
 # gives 60 grains and gamma_max = 0.2 sqrt(Kn/m), which absorbs >= 99.99 % at normal incidence and
@@ -24,7 +24,7 @@ DEFAULT_POWER = 2.0             # ramp exponent p (p = 3, 4 measured worse)
 def defaults(frequency: float, diameter: float, k: float, m: float) -> tuple[int, float]:
     """Default (grains, gamma_max / sqrt(Kn/m)) of a layer for a source of centre `frequency` (Hz)."""
     f_low = LOW_FREQUENCY_FRACTION * frequency
-    vp, _ = theory.eq10_speeds(diameter, k, m)
+    vp, _ = lattice.eq10_speeds(diameter, k, m)
     grains = max(MIN_GRAINS, int(round(GRAINS_PER_WAVELENGTH * vp / f_low / diameter)))
     damping = min(MAX_DAMPING, DAMPING_PER_OMEGA * 2 * math.pi * f_low / math.sqrt(k / m))
     return grains, round(damping, 4)
@@ -32,7 +32,7 @@ def defaults(frequency: float, diameter: float, k: float, m: float) -> tuple[int
 
 def resolve(boundary, frequency: float, material) -> tuple[int, float, float]:
     """(grains, gamma_max in sqrt(Kn/m), power) of a scene's layer, defaults filled."""
-    m = theory.disk_mass(material.diameter, material.density, material.thickness)
+    m = lattice.disk_mass(material.diameter, material.density, material.thickness)
     grains, damping = defaults(frequency, material.diameter, material.normal_stiffness, m)
     if boundary.layer_grains is not None:
         grains = boundary.layer_grains

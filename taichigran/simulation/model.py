@@ -87,31 +87,11 @@ class Model:
 
     def stiffness_matrix(self) -> sp.csr_matrix:
         """Linearised stiffness K (dof: ux, uy per grain, then theta per grain when rotating), so that
-        the internal force is -K u and the potential energy 1/2 u.K u."""
-        n, (i, j) = self.n, self.packing.contacts.T
-        d = self.packing.xy[j] - self.packing.xy[i]
-        nrm = d / np.linalg.norm(d, axis=1)[:, None]
-        ndof = 3 * n if self.rotation else 2 * n
-        rows, cols, vals = [], [], []
-
-        def add(g_idx, g_val, k):          # K += k g g^T for the constraint row g
-            for a in range(g_idx.shape[1]):
-                for b in range(g_idx.shape[1]):
-                    rows.append(g_idx[:, a]); cols.append(g_idx[:, b])
-                    vals.append(k * g_val[:, a] * g_val[:, b])
-
-        # normal stretch s = n.(u_j - u_i)
-        idx = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], axis=1)
-        add(idx, np.concatenate([-nrm, nrm], axis=1), self.k_n)
-        if self.rotation:                  # tangential slip t.(u_j - u_i) - R_i th_i - R_j th_j
-            t = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
-            idx = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1, 2 * n + i, 2 * n + j], axis=1)
-            val = np.concatenate([-t, t, -self.radius[i, None], -self.radius[j, None]], axis=1)
-            add(idx, val, self.k_s)
-        diag = np.arange(2 * n)
-        rows.append(diag); cols.append(diag); vals.append(self.wall_k.ravel())
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(ndof, ndof))
+        the internal force is -K u and the potential energy 1/2 u.K u (`physics.lattice.stiffness`)."""
+        i, j = self.packing.contacts.T
+        return theory.stiffness(self.n, i, j, self.packing.xy[j] - self.packing.xy[i], self.k_n,
+                                k_s=self.k_s if self.rotation else None, radius=self.radius,
+                                diagonal=self.wall_k.ravel())
 
     def mass_vector(self) -> np.ndarray:
         m = np.repeat(self.mass, 2)
