@@ -14,6 +14,7 @@ from pathlib import Path
 from taichigran.analysis import fit_run as fit_run_mod
 from taichigran.config import scene as scene_mod
 from taichigran.config.fit import MODELS
+from taichigran.config.validate import parse_overrides
 from taichigran.errors import SimulationError, UserError
 from taichigran.io.runfolder import load_fit
 from taichigran.physics.absorber import DEFAULT_POWER
@@ -62,7 +63,7 @@ def add_scene(sub):
 
 
 def scene_verb(args) -> int:
-    overrides = scene_mod.parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     for key, value in (("run.arch", args.arch), ("run.precision", args.precision),
                        ("run.duration", args.duration)):
         if value is not None:
@@ -194,7 +195,7 @@ def add_packing(sub):
 
 
 def packing_verb(args) -> int:
-    scene = scene_mod.load(args.scene, scene_mod.parse_overrides(args.set))
+    scene = scene_mod.load(args.scene, parse_overrides(args.set))
     text, out = inspect_packing.inspect_packing(scene, args.out, cache=not args.no_cache)
     print(text)
     print(f"  wrote {out}")

@@ -1,10 +1,11 @@
-"""Sweeps (taichigran.sweep): bad files fail in one line, resuming skips finished points, the local
-process pool and a local Dask cluster give the same table."""
+"""Sweeps (taichigran.config.sweep, taichigran.pipeline.sweep): bad files fail in one line, resuming
+skips finished points, the local process pool and a local Dask cluster give the same table."""
 import json
 
 import pytest
 
 from taichigran.cli import main
+from taichigran.config.sweep import load as load_sweep
 from taichigran.errors import UserError
 from taichigran.pipeline import sweep as sweep_mod
 
@@ -56,7 +57,7 @@ def cache_in_tmp(tmp_path, monkeypatch):
 def test_bad_sweep_files_fail_in_one_line(tmp_path, grid, extra, needle):
     path = write_sweep(tmp_path, grid, extra)
     with pytest.raises(UserError) as err:
-        sweep_mod.load(path)
+        load_sweep(path)
     assert needle in str(err.value) and "\n" not in str(err.value) and str(path) in str(err.value)
 
 
@@ -68,7 +69,7 @@ def test_bad_sweep_file_through_the_cli(tmp_path, capsys):
 
 def test_nested_grid_tables_are_dotted_keys(tmp_path):
     path = write_sweep(tmp_path, "[grid.packing]\nvacancy_fraction = [0.0, 0.1]\nseed = [1, 2]")
-    s = sweep_mod.load(path)
+    s = load_sweep(path)
     assert [k for k, _ in s.grid] == ["packing.vacancy_fraction", "packing.seed"]
     assert len(s.points()) == 4
 

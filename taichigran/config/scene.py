@@ -16,16 +16,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
-
 from taichigran.config.fit import parse_fit_table
+from taichigran.config.validate import Table, read_toml
 from taichigran.errors import UserError
 from taichigran.physics import absorber
 
-PACKING_KINDS = ("hexagonal", "jittered", "random")   # jittered, random: taichigran.disorder
+PACKING_KINDS = ("hexagonal", "jittered", "random")   # jittered, random: taichigran.geometry.disorder
 BOUNDARY_KINDS = ("rigid", "absorbing", "layer", "free")
 DASHPOTS = ("matched", "eq11")
 CONTACT_LAWS = ("bonded", "contact")
@@ -63,12 +59,12 @@ class Boundary:
     """rigid: walls (grain-wall springs of stiffness Kn) at the packing's outer edges.
     absorbing: the impedance-matched dashpot of Eq. 11 on the outermost grains.
     layer: a graded damping layer of `layer_grains` grains added outside width x height
-    (taichigran.layer): gamma = layer_damping sqrt(Kn/m) (d/L)^layer_power, then the matched dashpot.
+    (taichigran.geometry.layer): gamma = layer_damping sqrt(Kn/m) (d/L)^layer_power, then the matched dashpot.
     free: nothing."""
     kind: str = "rigid"
     dashpot: str = "matched"           # matched: c = sqrt(Kn m) with the disk mass; eq11: as printed
-    layer_grains: int | None = None    # layer only; default from the source frequency (layer.py)
-    layer_damping: float | None = None  # layer only: gamma_max / sqrt(Kn / m); default layer.py
+    layer_grains: int | None = None    # layer only; default from the source frequency (physics/absorber.py)
+    layer_damping: float | None = None  # layer only: gamma_max / sqrt(Kn / m); default physics/absorber.py
     layer_power: float = 2.0           # layer only: ramp exponent p
 
 
@@ -94,7 +90,7 @@ class ReceiverGroup:
 @dataclass(frozen=True)
 class Run:
     duration: float = 100e-6           # s
-    dt_safety: float = 0.1             # fraction of the critical time step (README: accuracy)
+    dt_safety: float = 0.1             # of the critical step (docs/benchmarks.md, 'Accuracy against the time step')
     precision: str = "f64"
     arch: str = "cpu"
     steps_per_launch: int = 8          # time steps fused into one kernel launch
@@ -118,7 +114,7 @@ class Scene:
     receivers: tuple                   # (ReceiverGroup, ...)
     run: Run
     output: Output
-    fit: Any = None                    # parsed [fit] table (taichigran.fitting), or None
+    fit: Any = None                    # parsed [fit] table (config.fit.FitConfig), or None
     path: str | None = None            # where the scene was read from
 
     def to_dict(self) -> dict:
@@ -171,31 +167,13 @@ def resolve(name_or_path: str | Path) -> Path:
     raise UserError(f"{name_or_path}: no such scene file (bundled scenes: {', '.join(bundled_scenes())})")
 
 
-def parse_overrides(items) -> dict:
-    """`--set TABLE.KEY=VALUE` items to {"TABLE.KEY": value}, the value in TOML syntax (a bare word
-    is taken as a string)."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key.count(".") != 1:
-            raise UserError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. run.duration=2e-5")
-        try:
-            out[key] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key] = value
-    return out
-
-
 def load(name_or_path: str | Path, overrides: dict | None = None) -> Scene:
     """Read, validate and resolve a scene. `overrides` maps 'table.key' to a value (e.g. from the CLI)."""
     path = resolve(name_or_path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise UserError(f"{path}: not a valid TOML file ({err})") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise UserError(f"{path}: cannot be read ({err})") from None
+    raw = read_toml(path)
     for dotted, value in (overrides or {}).items():
+        if dotted.count(".") != 1:
+            raise UserError(f"--set {dotted}: expected TABLE.KEY, e.g. run.duration")
         table, key = dotted.split(".")
         if table not in TABLES or not isinstance(raw.setdefault(table, {}), dict):
             raise UserError(f"--set {dotted}: {table!r} is not a table that --set can change; "
@@ -204,92 +182,39 @@ def load(name_or_path: str | Path, overrides: dict | None = None) -> Scene:
     return parse(raw, where=str(path))
 
 
-# ----------------------------------------------------------------------------------------------
-# Validation
-
-
-class _Table:
-    """Typed access to one TOML table, with messages that name the file and the key."""
-
-    def __init__(self, raw: Any, where: str, table: str, allowed: tuple[str, ...]):
-        self.where, self.table = where, table
-        if not isinstance(raw, dict):
-            self.fail("", f"must be a table, got {type(raw).__name__}")
-        unknown = sorted(set(raw) - set(allowed))
-        if unknown:
-            self.fail(unknown[0], f"unknown key; allowed: {', '.join(allowed)}")
-        self.raw = raw
-
-    def fail(self, key: str, what: str):
-        place = f"[{self.table}] {key}".strip() if self.table else key
-        raise UserError(f"{self.where}: {place}: {what}")
-
-    def number(self, key, default, *, positive=False, nonnegative=False, maximum=None):
-        if key not in self.raw:
-            return default
-        value = self.raw[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            self.fail(key, f"must be a number, got {value!r}")
-        if positive and value <= 0:
-            self.fail(key, f"must be > 0, got {value!r}")
-        if nonnegative and value < 0:
-            self.fail(key, f"must be >= 0, got {value!r}")
-        if maximum is not None and value > maximum:
-            self.fail(key, f"must be <= {maximum}, got {value!r}")
-        return float(value)
-
-    def integer(self, key, default, *, minimum=None):
-        if key not in self.raw:
-            return default
-        value = self.raw[key]
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(key, f"must be an integer, got {value!r}")
-        if minimum is not None and value < minimum:
-            self.fail(key, f"must be >= {minimum}, got {value!r}")
-        return value
-
-    def choice(self, key, default, allowed):
-        if key not in self.raw:
-            return default
-        value = self.raw[key]
-        if value not in allowed:
-            self.fail(key, f"must be one of {', '.join(allowed)}; got {value!r}")
-        return value
-
-    def string(self, key, default):
-        if key not in self.raw:
-            return default
-        if not isinstance(self.raw[key], str) or not self.raw[key]:
-            self.fail(key, f"must be a non-empty string, got {self.raw[key]!r}")
-        return self.raw[key]
-
-    def vector(self, key, default, *, unit=False):
-        if key not in self.raw:
-            return default
-        value = self.raw[key]
-        if (not isinstance(value, list) or len(value) != 2
-                or any(isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c)
-                       for c in value)):
-            self.fail(key, f"must be a list of two numbers [x, y], got {value!r}")
-        x, y = float(value[0]), float(value[1])
-        if unit:
-            norm = math.hypot(x, y)
-            if norm == 0:
-                self.fail(key, "must not be the zero vector")
-            x, y = x / norm, y / norm
-        return (x, y)
-
-
 TABLES = ("material", "packing", "boundary", "source", "run", "output", "fit")
 TOP_KEYS = ("name", "material", "packing", "boundary", "source", "receivers", "run", "output", "fit")
 
 
 def parse(raw: dict, where: str = "<scene>") -> Scene:
-    top = _Table(raw, where, "", TOP_KEYS)
+    """Validate the scene `raw` (as read from the file `where`) table by table, filling every default."""
+    top = Table(raw, where, "", TOP_KEYS)
     name = top.string("name", Path(where).stem)
+    material = _material(raw, where)
+    packing = _packing(raw, where, material)
+    boundary = _boundary(raw, where, packing)
+    source, boundary = _source(raw, where, packing, boundary, material)
+    receivers = _receivers(raw.get("receivers", []), where, packing, source)
+    run = _run(raw, where)
+    t = _table(raw, where, "output", Output)
+    output = Output(frame_interval=t.number("frame_interval", run.duration / 100, nonnegative=True),
+                    energy_samples=t.integer("energy_samples", Output.energy_samples, minimum=2))
+    fit = None
+    if "fit" in raw:
+        fit = parse_fit_table(raw["fit"], where)
+        if not receivers:
+            raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
+    return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
+                 receivers=receivers, run=run, output=output, fit=fit, path=where)
 
-    t = _Table(raw.get("material", {}), where, "material", tuple(f.name for f in dataclasses.fields(Material)))
-    d = Material()
+
+def _table(raw: dict, where: str, name: str, cls) -> Table:
+    """The table `name` of `raw`, its allowed keys the fields of the dataclass `cls`."""
+    return Table(raw.get(name, {}), where, name, tuple(f.name for f in dataclasses.fields(cls)))
+
+
+def _material(raw, where) -> Material:
+    t, d = _table(raw, where, "material", Material), Material()
     material = Material(
         diameter=t.number("diameter", d.diameter, positive=True),
         density=t.number("density", d.density, positive=True),
@@ -301,9 +226,11 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     )
     if material.initial_overlap >= 0.1 * material.diameter:
         t.fail("initial_overlap", f"must be well below the diameter (< {0.1 * material.diameter:g} m)")
+    return material
 
-    t = _Table(raw.get("packing", {}), where, "packing", tuple(f.name for f in dataclasses.fields(Packing)))
-    d = Packing()
+
+def _packing(raw, where, material: Material) -> Packing:
+    t, d = _table(raw, where, "packing", Packing), Packing()
     packing = Packing(
         kind=t.choice("kind", d.kind, PACKING_KINDS),
         width=t.number("width", d.width, positive=True),
@@ -323,9 +250,11 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     elif packing.vacancy_fraction > 0 and material.contact_law == "contact":
         t.fail("vacancy_fraction", f"must be 0 for a relaxed {packing.kind} packing with the contact law "
                                    "(removing grains unbalances its rest forces); set target_porosity")
+    return packing
 
-    t = _Table(raw.get("boundary", {}), where, "boundary", tuple(f.name for f in dataclasses.fields(Boundary)))
-    d = Boundary()
+
+def _boundary(raw, where, packing: Packing) -> Boundary:
+    t, d = _table(raw, where, "boundary", Boundary), Boundary()
     boundary = Boundary(kind=t.choice("kind", d.kind, BOUNDARY_KINDS),
                         dashpot=t.choice("dashpot", d.dashpot, DASHPOTS),
                         layer_grains=t.integer("layer_grains", d.layer_grains, minimum=1),
@@ -340,9 +269,12 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
                        f"got {packing.kind!r}")
     elif boundary.layer_grains is not None and boundary.layer_grains > 400:
         t.fail("layer_grains", f"must be <= 400, got {boundary.layer_grains}")
+    return boundary
 
-    t = _Table(raw.get("source", {}), where, "source", tuple(f.name for f in dataclasses.fields(Source)))
-    d = Source()
+
+def _source(raw, where, packing: Packing, boundary: Boundary, material: Material):
+    """The source, and the boundary with the layer defaults that depend on its frequency."""
+    t, d = _table(raw, where, "source", Source), Source()
     centre = (packing.width / 2, packing.height / 2)
     source = Source(
         wavelet=t.choice("wavelet", d.wavelet, WAVELETS),
@@ -355,14 +287,14 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     if source.delay is None:
         source = dataclasses.replace(source, delay=1.2 / source.frequency)
     _inside(t, "position", source.position, packing)
-    if boundary.kind == "layer":               # layer defaults depend on the source frequency
+    if boundary.kind == "layer":
         grains, damping, _ = absorber.resolve(boundary, source.frequency, material)
         boundary = dataclasses.replace(boundary, layer_grains=grains, layer_damping=damping)
+    return source, boundary
 
-    receivers = _receivers(raw.get("receivers", []), where, packing, source)
 
-    t = _Table(raw.get("run", {}), where, "run", tuple(f.name for f in dataclasses.fields(Run)))
-    d = Run()
+def _run(raw, where) -> Run:
+    t, d = _table(raw, where, "run", Run), Run()
     run = Run(
         duration=t.number("duration", d.duration, positive=True),
         dt_safety=t.number("dt_safety", d.dt_safety, positive=True),
@@ -374,25 +306,10 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     )
     if run.steps_per_launch > 64:
         t.fail("steps_per_launch", f"must be <= 64 (compile time grows with it), got {run.steps_per_launch}")
-
-    t = _Table(raw.get("output", {}), where, "output", tuple(f.name for f in dataclasses.fields(Output)))
-    d = Output()
-    output = Output(
-        frame_interval=t.number("frame_interval", run.duration / 100, nonnegative=True),
-        energy_samples=t.integer("energy_samples", d.energy_samples, minimum=2),
-    )
-
-    fit = None
-    if "fit" in raw:
-        fit = parse_fit_table(raw["fit"], where)
-        if not receivers:
-            raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
-
-    return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
-                 receivers=receivers, run=run, output=output, fit=fit, path=where)
+    return run
 
 
-def _inside(t: _Table, key: str, xy, packing: Packing):
+def _inside(t: Table, key: str, xy, packing: Packing):
     x, y = xy
     if not (0.0 <= x <= packing.width and 0.0 <= y <= packing.height):
         t.fail(key, f"({x:g}, {y:g}) m lies outside the packing [0, {packing.width:g}] x "
@@ -406,7 +323,7 @@ def _receivers(raw, where: str, packing: Packing, source: Source) -> tuple:
         raise UserError(f"{where}: receivers: must be an array of tables [[receivers]]")
     groups = []
     for k, entry in enumerate(raw):
-        t = _Table(entry, where, f"receivers #{k + 1}", ("name", "position", "ring"))
+        t = Table(entry, where, f"receivers #{k + 1}", ("name", "position", "ring"))
         has_pos, has_ring = "position" in entry, "ring" in entry
         if has_pos == has_ring:
             t.fail("", "needs exactly one of `position = [x, y]` or a `ring` table")
@@ -415,7 +332,7 @@ def _receivers(raw, where: str, packing: Packing, source: Source) -> tuple:
             _inside(t, "position", xy, packing)
             groups.append(ReceiverGroup(name=t.string("name", f"receiver {k + 1}"), positions=(xy,)))
             continue
-        r = _Table(entry["ring"], where, f"receivers #{k + 1} ring", ("center", "radius", "count"))
+        r = Table(entry["ring"], where, f"receivers #{k + 1} ring", ("center", "radius", "count"))
         centre = r.vector("center", source.position)
         radius = r.number("radius", None, positive=True)
         if radius is None:

@@ -13,7 +13,8 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
-def _atomic(path: Path, write, mode: str = "wb") -> Path:
+def atomic_write(path: Path, write, mode: str = "wb") -> Path:
+    """Call ``write(fh)`` on a temporary file beside `path`, then rename it to `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -31,23 +32,23 @@ def _atomic(path: Path, write, mode: str = "wb") -> Path:
 
 def save_npz(path, **arrays) -> Path:
     """np.savez_compressed, atomically."""
-    return _atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
+    return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
 def save_json(path, obj) -> Path:
     """JSON with indentation and a trailing newline, atomically; numpy scalars/arrays are converted."""
     text = json.dumps(obj, indent=2, default=_to_builtin) + "\n"
-    return _atomic(path, lambda fh: fh.write(text), mode="w")
+    return atomic_write(path, lambda fh: fh.write(text), mode="w")
 
 
 def save_text(path, text: str) -> Path:
-    return _atomic(path, lambda fh: fh.write(text), mode="w")
+    return atomic_write(path, lambda fh: fh.write(text), mode="w")
 
 
 def save_figure(fig, path, **kwargs) -> Path:
     """Save a matplotlib figure atomically (format taken from the file name)."""
     fmt = Path(path).suffix.lstrip(".") or "png"
-    return _atomic(path, lambda fh: fig.savefig(fh, format=fmt, **kwargs))
+    return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, **kwargs))
 
 
 def _to_builtin(obj):

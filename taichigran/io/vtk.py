@@ -22,7 +22,8 @@ from taichigran.io.atomic import save_text
 INSTALL_HINT = "VTK output needs meshio: pip install meshio"
 
 
-def _meshio():
+def require_meshio():
+    """The meshio module, or a UserError saying how to install it."""
     try:
         import meshio
     except ImportError:
@@ -42,7 +43,7 @@ def write_vtk_series(out_dir, frames, name: str = "wavefield", progress: bool = 
     ``radius`` [N], ``boundary`` [N], ``source_id``, ``receiver_ids`` (the frames.npz arrays).
     Returns the .pvd path followed by the .vtu paths. Every file is written atomically.
     """
-    meshio = _meshio()
+    meshio = require_meshio()
     out_dir = Path(out_dir)
     sub = out_dir / "vtk"
     sub.mkdir(parents=True, exist_ok=True)

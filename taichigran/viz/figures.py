@@ -15,6 +15,7 @@ for the panel titles).
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +75,6 @@ def divergence_time(fa, fb, level=0.5):
 def _panel(ax, frames, k, scale, size):
     from matplotlib.collections import EllipseCollection
 
-
     xy, r = frames["xy"], frames["radius"]
     ext = frame_extent(xy, r, frames["box"])
     raster = Raster(xy, r, ext, size)
@@ -107,28 +107,13 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="line
     scale: colour scale of |v| ("linear", 0 .. 99.5th percentile of both runs, or "log").
     out_dir: default ``<run_a>/../compare_<a>_<b>``. Returns the two PNG paths.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm, Normalize
-
-
     run_a, run_b = Path(run_a), Path(run_b)
     fa, fb = load_frames(run_a), load_frames(run_b)
-    ta, tb = load_npz(run_a / "traces.npz", TRACE_KEYS), load_npz(run_b / "traces.npz", TRACE_KEYS)
-    for run, tr in ((run_a, ta), (run_b, tb)):
-        if tr["velocity"].ndim != 3 or tr["velocity"].shape[1:] != (len(tr["t"]), 2) \
-                or len(tr["velocity"]) == 0:
-            raise UserError(f"{run / 'traces.npz'}: velocity has shape {tr['velocity'].shape}, "
-                            f"expected [n_receivers > 0, {len(tr['t'])}, 2]")
+    ta, tb = _load_traces(run_a), _load_traces(run_b)
     out_dir = Path(out_dir) if out_dir is not None else \
         run_a.resolve().parent / f"compare_{run_a.resolve().name}_{run_b.resolve().name}"
     names = [boundary_kind(run_a) or run_a.name, boundary_kind(run_b) or run_b.name]
-
     if fa["xy"].shape != fb["xy"].shape or not np.allclose(fa["xy"], fb["xy"]):
-        import sys
-
         print(f"compare: {run_a} and {run_b} hold different grains ({len(fa['xy'])} and "
               f"{len(fb['xy'])}); the reflected arrival is meaningful for one medium with two "
               "boundaries", file=sys.stderr)
@@ -136,12 +121,31 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="line
     ib = receiver_one(tb["receiver_grain_xy"], tb["source_xy"])
     va, vb = ta["velocity"][ia, :, 0], tb["velocity"][ib, :, 0]
     t_refl = reflected_arrival(ta["t"], va, tb["t"], vb)
-
     t_snap = time
     if t_snap is None:
         t_snap = divergence_time(fa, fb)
     if t_snap is None:
         t_snap = t_refl if t_refl is not None else 0.5 * (fa["t"][0] + fa["t"][-1])
+    return [_fig4ab(fa, fb, t_snap, names, scale, size, out_dir / "fig4ab_wavefield.png"),
+            _fig4c(ta["t"], va, tb["t"], vb, t_refl, names, out_dir / "fig4c_receiver1.png")]
+
+
+def _load_traces(run: Path) -> dict:
+    tr = load_npz(run / "traces.npz", TRACE_KEYS)
+    if tr["velocity"].ndim != 3 or tr["velocity"].shape[1:] != (len(tr["t"]), 2) or len(tr["velocity"]) == 0:
+        raise UserError(f"{run / 'traces.npz'}: velocity has shape {tr['velocity'].shape}, "
+                        f"expected [n_receivers > 0, {len(tr['t'])}, 2]")
+    return tr
+
+
+def _fig4ab(fa, fb, t_snap, names, scale, size, path) -> Path:
+    """Fig. 4(a)/(b): |v| of both runs at the frame nearest `t_snap`, on one colour scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm, Normalize
+
     ka = int(np.argmin(np.abs(fa["t"] - t_snap)))
     kb = int(np.argmin(np.abs(fb["t"] - fa["t"][ka])))
     scale = ColourScale.for_field("vmag", np.concatenate([scale_samples(fa, "vmag"),
@@ -154,27 +158,36 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="line
     norm = LogNorm(scale.vmin, scale.vmax) if scale.kind == "log" else Normalize(0.0, scale.vmax)
     sm = plt.cm.ScalarMappable(norm=norm, cmap=scale.cmap)
     fig.colorbar(sm, ax=axes, shrink=0.85, label="|v| (m/s)")
-    written = [save_figure(fig, out_dir / "fig4ab_wavefield.png", dpi=150)]
+    written = save_figure(fig, path, dpi=150)
     plt.close(fig)
+    return written
+
+
+def _fig4c(t_a, va, t_b, vb, t_refl, names, path) -> Path:
+    """Fig. 4(c): Receiver 1 velocity v_x (m/s) of both runs against time (µs), the reflection marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
     us = 1e6
-    ax.plot(ta["t"] * us, va, color="k", lw=1.0, label=f"(a) {names[0]}")
-    ax.plot(tb["t"] * us, vb, color="tab:red", lw=1.0, ls="--", label=f"(b) {names[1]}")
+    ax.plot(t_a * us, va, color="k", lw=1.0, label=f"(a) {names[0]}")
+    ax.plot(t_b * us, vb, color="tab:red", lw=1.0, ls="--", label=f"(b) {names[1]}")
     peak = max(np.nanmax(np.abs(va)), np.nanmax(np.abs(vb)))
     if t_refl is not None:
         ax.axvline(t_refl * us, color="0.5", lw=0.8, ls=":")
         ax.annotate(f"reflected arrival, {t_refl * us:.1f} µs", xy=(t_refl * us, 1.02 * peak),
-                    xytext=(t_refl * us + 0.04 * (ta["t"][-1] - ta["t"][0]) * us, 1.22 * peak),
+                    xytext=(t_refl * us + 0.04 * (t_a[-1] - t_a[0]) * us, 1.22 * peak),
                     ha="left", va="center", arrowprops=dict(arrowstyle="->", color="0.3"),
                     fontsize=9)
     ax.set_ylim(-1.35 * peak, 1.35 * peak)
-    ax.set_xlim(max(ta["t"][0], tb["t"][0]) * us, min(ta["t"][-1], tb["t"][-1]) * us)
+    ax.set_xlim(max(t_a[0], t_b[0]) * us, min(t_a[-1], t_b[-1]) * us)
     ax.set_xlabel("t (µs)")
     ax.set_ylabel("Receiver 1 velocity $v_x$ (m/s)")
     ax.set_title("Receiver 1 velocity")
     ax.legend(fontsize=8, loc="lower right")
-    written.append(save_figure(fig, out_dir / "fig4c_receiver1.png", dpi=150))
+    written = save_figure(fig, path, dpi=150)
     plt.close(fig)
     return written
 
@@ -188,7 +201,6 @@ def rte_figure1(path="rte.png"):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
 
     fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     tau = np.linspace(0, 20, 4001)[1:]
@@ -217,7 +229,6 @@ def packing_figure(p: Packing, path, *, normal_stiffness: float = 1.0, title: st
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Circle
-
 
     x0, y0, x1, y1 = p.box
     aspect = (y1 - y0) / (x1 - x0)

@@ -7,11 +7,11 @@ m) and writes, into the same folder:
 - ``snapshot_<field>_<t in us>us.png``: one frame with its colour bar and time (palette PNG);
 - ``movie_<field>.gif|.mp4|.png`` (the ``.png`` movie is an animated PNG), encoded in a background
   thread while the frames are coloured;
-- with ``vtk=True``: ``wavefield.pvd`` and ``vtk/wavefield_<k>.vtu`` (``taichigran.vtk``).
+- with ``vtk=True``: ``wavefield.pvd`` and ``vtk/wavefield_<k>.vtu`` (``taichigran.io.vtk``).
 
 Fields: ``vmag`` |v| (default), ``vx``, ``vy`` (m/s); ``umag`` |u|, ``ux``, ``uy`` (m). The colour scale
 is fixed over the whole movie so that decay shows: log over 3 decades below the 99.5th percentile of
-all frames for magnitudes, symmetric linear for signed components (``taichigran.raster``).
+all frames for magnitudes, symmetric linear for signed components (``taichigran.viz.raster``).
 ``compare_runs`` (paper Fig. 4) lives in ``taichigran.viz.figures``, ``LiveView`` in
 ``taichigran.viz.live``. Writing the same run with the same options gives the same bytes (PNG, GIF).
 """
@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from taichigran.errors import UserError
-from taichigran.io.atomic import _atomic
+from taichigran.io.atomic import atomic_write
 from taichigran.io.runfolder import load_frames
-from taichigran.io.vtk import _meshio, write_vtk_series
+from taichigran.io.vtk import require_meshio, write_vtk_series
 from taichigran.viz.raster import ColourScale, FrameComposer, Raster, field_values, frame_extent
 
 FORMATS = ("gif", "mp4", "png")
@@ -78,7 +78,7 @@ def save_png(path, frame, palette) -> Path:
     """A palette frame uint8 [H, W] as a palette PNG, atomically."""
 
     img = _pil(frame, palette)
-    return _atomic(path, lambda fh: img.save(fh, format="PNG"))
+    return atomic_write(path, lambda fh: img.save(fh, format="PNG"))
 
 
 def have_ffmpeg() -> bool:
@@ -184,20 +184,10 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
     cmap: a matplotlib colour map. every: the movie takes every ``every``-th frame (smaller files).
     movie=False: snapshots only. Returns the paths written.
     """
-
     run_dir = Path(run_dir)
-    if fmt not in FORMATS:
-        raise UserError(f"movie format {fmt!r} is not known; choose one of {', '.join(FORMATS)}")
-    if not fps > 0:
-        raise UserError(f"frame rate {fps} must be > 0")
-    if int(every) != every or every < 1:
-        raise UserError(f"--every {every}: give a whole number of frames >= 1")
-    if vtk:
-
-        _meshio()  # fail before drawing anything: one line on how to install it
+    _check_options(fmt, fps, every, vtk)
     frames = load_frames(run_dir)
     t = frames["t"]
-    nf = len(t)
     if snapshot_times is None:
         snapshot_times = [t[0] + q * (t[-1] - t[0]) for q in (0.1, 0.25, 0.5, 1.0)]
     snaps = _frame_indices(t, snapshot_times, run_dir / "frames.npz")
@@ -205,48 +195,65 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
                                cmap=cmap)
     raster = Raster(frames["xy"], frames["radius"],
                     frame_extent(frames["xy"], frames["radius"], frames["box"]), size)
-    comp = FrameComposer(sc, *raster.shape)
-    palette = sc.palette()
-    written = []
     writer = None
     if movie:
         if fmt == "mp4" and not have_ffmpeg():
             print("render: MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); writing a GIF",
                   file=sys.stderr)
             fmt = "gif"
-        writer = MovieWriter(run_dir / f"movie_{field}.{fmt}", palette, fps)
-    movie_ks = set(range(0, nf, int(every)))
-    ks = sorted(movie_ks | set(snaps)) if movie else snaps
-    t0 = time.perf_counter()
-    live = progress and sys.stderr.isatty()  # a counter on a terminal, one summary line in a log
-    shown = 0.0
-    busy = 0.0
+        writer = MovieWriter(run_dir / f"movie_{field}.{fmt}", sc.palette(), fps)
+    movie_ks = set(range(0, len(t), int(every))) if movie else set()
     try:
-        for n_done, k in enumerate(ks, 1):
-            a = time.perf_counter()
-            vals = field_values(field, frames["velocity"][k], frames["displacement"][k])
-            frame = comp.compose(raster.index_image(sc.index(vals)), t[k])
-            busy += time.perf_counter() - a
-            if k in snaps:
-                written.append(save_png(run_dir / f"snapshot_{field}_{time_label(t[k])}us.png",
-                                        frame, palette))
-            if writer is not None and k in movie_ks:
-                writer.put(frame)
-            if live and (time.perf_counter() - shown > 0.2 or n_done == len(ks)):
-                shown = time.perf_counter()
-                print(f"\rrender: frame {n_done}/{len(ks)}", end="", file=sys.stderr, flush=True)
-        if writer is not None:
-            written.append(writer.close())
-            writer = None
-    finally:
+        written = _draw_frames(run_dir, frames, field, sc, raster, snaps, movie_ks, writer, progress)
+    except BaseException:
         if writer is not None:
             writer.abort()
+        raise
+    if vtk:
+        written += write_vtk_series(run_dir, frames, progress=progress)
+    return written
+
+
+def _check_options(fmt, fps, every, vtk) -> None:
+    """One-line errors for impossible options, before anything is drawn."""
+    if fmt not in FORMATS:
+        raise UserError(f"movie format {fmt!r} is not known; choose one of {', '.join(FORMATS)}")
+    if not fps > 0:
+        raise UserError(f"frame rate {fps} must be > 0")
+    if int(every) != every or every < 1:
+        raise UserError(f"--every {every}: give a whole number of frames >= 1")
+    if vtk:
+        require_meshio()  # one line on how to install it
+
+
+def _draw_frames(run_dir, frames, field, sc, raster, snaps, movie_ks, writer, progress) -> list[Path]:
+    """Colour each frame that a snapshot or the movie needs: snapshots saved as PNG, movie frames
+    queued to `writer` (closed at the end); a frame counter on a terminal, one summary line in a log."""
+    t = frames["t"]
+    comp = FrameComposer(sc, *raster.shape)
+    palette = sc.palette()
+    ks = sorted(movie_ks | set(snaps)) if movie_ks else snaps
+    written = []
+    t0 = time.perf_counter()
+    live = progress and sys.stderr.isatty()
+    shown = busy = 0.0
+    for n_done, k in enumerate(ks, 1):
+        a = time.perf_counter()
+        vals = field_values(field, frames["velocity"][k], frames["displacement"][k])
+        frame = comp.compose(raster.index_image(sc.index(vals)), t[k])
+        busy += time.perf_counter() - a
+        if k in snaps:
+            written.append(save_png(run_dir / f"snapshot_{field}_{time_label(t[k])}us.png", frame, palette))
+        if writer is not None and k in movie_ks:
+            writer.put(frame)
+        if live and (time.perf_counter() - shown > 0.2 or n_done == len(ks)):
+            shown = time.perf_counter()
+            print(f"\rrender: frame {n_done}/{len(ks)}", end="", file=sys.stderr, flush=True)
+    if writer is not None:
+        written.append(writer.close())
     if progress:
         h, w = raster.shape
         print(f"{chr(13) if live else ''}render: {len(ks)} frames of {raster.n} grains at {w}x{h} px, "
               f"{1e3 * busy / max(len(ks), 1):.1f} ms/frame to colour, "
               f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)
-    if vtk:
-
-        written += write_vtk_series(run_dir, frames, progress=progress)
     return written
