@@ -72,6 +72,12 @@ def run(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def full(run):
+    """The page of ``run`` with the default budget, and what it holds."""
+    return viewer.build_page(run, size=SIZE)
+
+
 def page_data(page: str) -> dict:
     m = re.search(r'<script type="application/json" id="data">(.*?)</script>', page, re.S)
     return json.loads(m.group(1))
@@ -91,8 +97,8 @@ def expected_rgb(run, field, k, size=SIZE):
 
 # -- the page without a browser ----------------------------------------------------------------------
 
-def test_page_holds_every_frame_and_field_exactly(run):
-    page, info = viewer.build_page(run, size=SIZE)
+def test_page_holds_every_frame_and_field_exactly(run, full):
+    page, info = full
     data = page_data(page)
     f = load_frames(run)
     assert info["frames"] == NF and data["frames"] == list(range(NF)) and not data["notes"]
@@ -109,8 +115,8 @@ def test_page_holds_every_frame_and_field_exactly(run):
     assert not re.search(r"https?://|src=\"(?!data:)", page), "the page must fetch nothing"
 
 
-def test_budget_keeps_every_kth_frame_and_says_so(run):
-    page, info = viewer.build_page(run, size=SIZE)
+def test_budget_keeps_every_kth_frame_and_says_so(run, full):
+    page, info = full
     data = page_data(page)
     fixed = len(viewer._page({**data, "fields": [], "t": [], "frames": [], "notes": []}).encode()) + 2000
     frames = info["bytes"] - fixed    # bytes of all six fields' frames
@@ -130,9 +136,9 @@ def test_budget_keeps_every_kth_frame_and_says_so(run):
         viewer.build_page(run, size=SIZE, budget=fixed // 2)
 
 
-def test_fit_numbers_and_curve_reproduce_fit_json(run):
+def test_fit_numbers_and_curve_reproduce_fit_json(run, full):
     fit = json.loads((run / "fit.json").read_text())
-    data = page_data(viewer.build_page(run, size=SIZE)[0])
+    data = page_data(full[0])
     tr = np.load(run / "traces.npz")
     t = tr["t"]
     dt = t[1] - t[0]
@@ -149,8 +155,6 @@ def test_fit_numbers_and_curve_reproduce_fit_json(run):
         geometry = {"distances": tr["receiver_distance"][idx]}
         curve = viewer.fit_model(f, t[keep], geometry, dt)
         assert np.sqrt(np.mean(np.log(smooth[keep] / curve) ** 2)) == pytest.approx(f["misfit"], rel=1e-6)
-    text = viewer.build_page(run, size=SIZE)[0]
-    assert "l = ${mm(m.mean_free_path)} mm" in text  # the legend and table print l and its interval
 
 
 def test_write_viewer_and_render_verb(run, tmp_path, capsys):
@@ -260,10 +264,11 @@ WAVE_PIXELS = """(() => { const c = document.createElement('canvas'), w = D.widt
 
 
 @pytest.fixture(scope="module")
-def browser(run, tmp_path_factory):
+def browser(run, full, tmp_path_factory):
     if CHROMIUM is None:
         pytest.skip("Chromium not found (Debian: apt-get install chromium); the viewer's browser test needs it")
-    page = viewer.write_viewer(run, size=SIZE, progress=False)
+    page = tmp_path_factory.mktemp("page") / "viewer.html"
+    page.write_text(full[0], encoding="utf-8")
     b = DevTools(CHROMIUM, tmp_path_factory.mktemp("chromium-profile"))
     try:
         b.open(page.resolve().as_uri())
@@ -323,4 +328,7 @@ def test_browser_slider_keys_field_and_receiver_click(browser, run):
     assert browser.js("document.body.dataset.receiver") == "2"
     assert browser.js("document.getElementById('receiver').value") == "2"
     assert "ring" in browser.js("document.querySelector('#fit tr.sel').textContent")
+    table = browser.js("document.getElementById('fit').innerText")
+    for g in json.loads((run / "fit.json").read_text())["groups"]:   # l and its interval, in mm
+        assert all(f"{1e3 * x:#.3g}" in table for x in [g["mean_free_path"], *g["interval"]]), table
     assert browser.errors() == []
