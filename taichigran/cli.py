@@ -18,7 +18,7 @@ from taichigran.config.validate import parse_overrides
 from taichigran.errors import SimulationError, UserError
 from taichigran.io.runfolder import load_fit
 from taichigran.physics.absorber import DEFAULT_POWER
-from taichigran.pipeline import absorption, bench, inspect_packing, run_scene, sweep
+from taichigran.pipeline import absorption, api, bench, inspect_packing, run_scene, sweep
 from taichigran.viz import figures, movie
 
 FIELDS = ("vmag", "vx", "vy", "umag", "ux", "uy")
@@ -68,13 +68,11 @@ def scene_verb(args) -> int:
                        ("run.duration", args.duration)):
         if value is not None:
             overrides[key] = value
-    scene = scene_mod.load(args.scene, overrides)
-    out = args.out or Path("runs") / scene.name
-    summary = run_scene.run_scene(scene, out, render=not args.no_render, fit=not args.no_fit,
-                                  progress=not args.quiet, show=args.show)
-    print(run_scene.format_summary(summary, out))
-    if "fit" in summary["wall_time"]:
-        print(fit_run_mod.format_table(load_fit(out)))
+    run = api.run(args.scene, args.out, render=not args.no_render, fit=not args.no_fit,
+                  progress=not args.quiet, show=args.show, **overrides)
+    print(run_scene.format_summary(run.summary, run.folder))
+    if "fit" in run.summary["wall_time"]:
+        print(fit_run_mod.format_table(load_fit(run.folder)))
     return 0
 
 

@@ -1,11 +1,13 @@
-"""Disordered packings (taichigran.disorder): targets, equilibrium, determinism, cache, errors, verb."""
+"""Disordered packings (taichigran.geometry.disorder, .fire): targets, equilibrium, determinism, cache,
+errors, verb, and the FIRE kernels and controller alone."""
 import numpy as np
 import pytest
 from conftest import make_scene
 
+from taichigran.backend import init_taichi
 from taichigran.cli import main
 from taichigran.errors import UserError
-from taichigran.geometry import disorder
+from taichigran.geometry import disorder, fire
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
 
@@ -129,3 +131,31 @@ def test_vacancies_share_the_cached_relaxed_packing(tmp_path):
     s_dense, s_loose = disorder.statistics(dense), disorder.statistics(loose)
     assert s_loose["porosity"] > s_dense["porosity"] + 0.15
     assert s_loose["mean_coordination"] < s_dense["mean_coordination"] and s_loose["rattlers_left"] == 0
+
+
+def test_fire_forces_on_three_grains():
+    """The force kernel alone (lengths in D, k = 1): two disks overlapping by 0.1 push each other apart
+    by 0.1, a third overlapping the top wall by 0.2 is pushed down by 0.2."""
+    init_taichi("cpu", "f64")
+    xy, r = np.array([[1.0, 1.0], [1.9, 1.0], [3.0, 3.0]]), np.array([0.5, 0.5, 0.4])
+    s = fire.allocate(xy, r, np.ones(3), fire.grid(xy, r, (0.0, 0.0, 4.0, 3.2)))
+    fire.build_lists(s, 1.0)
+    assert s.nc.to_numpy().tolist() == [1, 1, 0]
+    power, f2, v2, fmax, disp2 = fire.forces(s, 1.0)
+    np.testing.assert_allclose(s.f.to_numpy(), [[-0.1, 0.0], [0.1, 0.0], [0.0, -0.2]], atol=1e-12)
+    assert power == 0 and v2 == 0 and disp2 == 0                  # at rest, where the lists were built
+    assert f2 == pytest.approx(0.01 + 0.01 + 0.04) and fmax == pytest.approx(0.2)
+    assert fire.forces(s, 0.5)[1] == pytest.approx(0.0)            # radii halved: no overlap left
+    assert fire.forces(s, 0.5)[3] == 0
+
+
+def test_fire_control_speeds_up_going_downhill_and_stops_going_uphill():
+    c = fire.Control(m_min=1.0)
+    dt0 = c.dt
+    steps = [c.update(1.0, 4.0, 1.0) for _ in range(fire.FIRE["n_min"] + 3)]
+    assert steps[0] == (dt0, 1 - fire.FIRE["alpha0"], fire.FIRE["alpha0"] * 0.5)   # alpha |v| / |F|
+    assert steps[-1][0] == pytest.approx(dt0 * fire.FIRE["f_inc"] ** 3)          # after n_min steps
+    assert c.alpha < fire.FIRE["alpha0"]
+    dt, cv, cf = c.update(-1.0, 4.0, 1.0)                   # uphill: stop, smaller step, alpha reset
+    assert (cv, cf) == (0.0, 0.0) and dt == pytest.approx(steps[-1][0] * fire.FIRE["f_dec"])
+    assert c.alpha == fire.FIRE["alpha0"] and c.since_negative == 0

@@ -8,10 +8,22 @@ from pathlib import Path
 import numpy as np
 
 from taichigran.errors import UserError
+from taichigran.io.atomic import save_npz
 
 FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
               "receiver_ids", "box")
 TRACE_KEYS = ("t", "velocity", "receiver_grain_xy", "source_xy")
+ENERGY_KEYS = ("t", "kinetic", "potential", "source_work", "absorbed")
+ARRAY_FILES = {"traces.npz": TRACE_KEYS, "energy.npz": ENERGY_KEYS, "frames.npz": FRAME_KEYS}
+
+
+def write_arrays(run_dir, name: str, **arrays) -> Path:
+    """Write the array file `name` of a run folder (traces.npz, energy.npz or frames.npz) atomically,
+    in the order given; the arrays its readers need (ARRAY_FILES[name]) must be among them."""
+    missing = [k for k in ARRAY_FILES[name] if k not in arrays]
+    if missing:
+        raise ValueError(f"{name}: missing array(s) {', '.join(missing)}")
+    return save_npz(Path(run_dir) / name, **arrays)
 
 
 def load_npz(path, keys) -> dict:

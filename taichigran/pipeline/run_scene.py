@@ -1,14 +1,20 @@
 """`python -m taichigran scene SCENE`: run a scene end to end and write its run folder.
 
-The method, in the order of the paper's Section 3: build the packing and its contact network, derive
-the time step from the model's own critical step (dt = dt_safety * 2 / omega_max), propagate the
-Ricker source, record the receivers and the energy budget, measure the wave speed from first arrivals
-against Eq. 10 and the lattice dispersion, then (when asked) fit the RTE and render the wavefield.
+The method, in the order of the paper's Section 3, one function a step:
+  build_model        the packing of each realisation and its contact network (simulation.model)
+  time_step          dt = dt_safety x 2 / omega_max, omega_max the model's own highest frequency
+  check_source       the source frequency below omega_max / 2 pi; check_fit_geometry: receivers to fit
+  propagate          the Ricker source through the time loop (simulation.solver), recording the
+                     receivers, the energy budget and the wavefield frames
+  lattice_theory     Eq. 10 speeds, lattice phase and group velocities at the source frequency
+  measure_speeds     P and S speeds from first arrivals (analysis.arrivals)
+  energy_balance     source work = kinetic + potential + absorbed, to round-off
+  write_run_folder   traces.npz, energy.npz, frames.npz (io.runfolder) and summary.json
+then, when asked, the RTE fit (analysis.fit_run) and the pictures (viz.movie). SI units throughout.
 """
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import math
 import platform
 import sys
@@ -25,7 +31,8 @@ from taichigran.errors import SimulationError, UserError
 from taichigran.geometry.build import build_packing
 from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
-from taichigran.io.atomic import save_json, save_npz
+from taichigran.io.atomic import save_json
+from taichigran.io.runfolder import write_arrays
 from taichigran.physics import lattice as theory
 from taichigran.progress import Progress
 from taichigran.simulation import model as model_mod
@@ -34,40 +41,9 @@ from taichigran.version import __version__
 from taichigran.viz.live import LiveView
 from taichigran.viz.movie import render_run
 
-# Below this many grains a second thread costs more (waking it) than it saves (MEASURED.md).
+# Below this many grains a second thread costs more (waking it) than it saves (docs/benchmarks.md,
+# 'Kernel launch cost').
 ONE_THREAD_BELOW = 20_000
-
-
-def prepare(scene):
-    """Packing, model, time step and step count; raises UserError for impossible runs."""
-    t0 = time.perf_counter()
-    models = []
-    for r in range(scene.run.realisations):       # independent packings: seed, seed + 1, ...
-        p = dataclasses.replace(scene.packing, seed=scene.packing.seed + r)
-        models.append(model_mod.build_model(scene, build_packing(p, scene.material.diameter)))
-    model = model_mod.merge(models)
-    packing = model.packing
-    omega = model.omega_max()
-    dt_crit = 2 / omega
-    dt = scene.run.time_step or scene.run.dt_safety * dt_crit
-    if scene.run.duration < dt:
-        raise UserError(f"{scene.path}: [run] duration: {scene.run.duration:g} s is shorter than one "
-                        f"time step ({dt:.3g} s = dt_safety x critical step {dt_crit:.3g} s)")
-    f_max = omega / (2 * math.pi)
-    if scene.source.frequency > f_max:
-        raise UserError(f"{scene.path}: [source] frequency: {scene.source.frequency:g} Hz is above the "
-                        f"highest frequency the packing carries ({f_max:.4g} Hz): nothing would propagate")
-    if 1 / scene.source.frequency < 10 * dt <= 10 * dt_crit:
-        print(f"taichigran: warning: a source period is only {1 / scene.source.frequency / dt:.1f} time "
-              f"steps; lower [run] dt_safety or time_step for a resolved wavelet", file=sys.stderr)
-    if scene.fit is not None:              # what the fit will need, checked before anything runs
-        if len(model.receiver_ids) == 0:
-            raise UserError(f"{scene.path}: [fit] needs at least one [[receivers]] entry")
-        if np.any(model.receiver_ids[model.realisation[model.receiver_ids] == 0] == model.source_id):
-            raise UserError(f"{scene.path}: [fit]: a receiver sits on the source grain (distance 0); "
-                            f"move it at least one grain away")
-    steps = int(math.ceil(scene.run.duration / dt))
-    return packing, model, dt, dt_crit, steps, time.perf_counter() - t0
 
 
 @dataclass
@@ -80,46 +56,8 @@ class Simulation:
     summary: dict
 
 
-def simulate(scene, *, progress: bool = False, threads: int | None = None,
-             show: bool = False) -> Simulation:
-    """Build and run `scene` without writing anything; `show`: a live window where a display exists."""
-
-    packing, model, dt, dt_crit, steps, t_model = prepare(scene)
-    arch = resolve_arch(scene.run.arch)
-    if arch != scene.run.arch:
-        print(f"taichigran: arch {scene.run.arch} is not available here; running on the CPU",
-              file=sys.stderr)
-    if threads is None and arch == "cpu":
-        threads = 1 if model.n < ONE_THREAD_BELOW else None
-    energy_every = max(1, steps // scene.output.energy_samples)
-    fi = scene.output.frame_interval
-    frame_every = max(1, int(round(fi / dt))) if fi else 0
-    t0 = time.perf_counter()
-    solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
-                    arch=arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
-                    dt_critical=dt_crit, serial=arch == "cpu" and threads == 1)
-    view = None
-    if show:                               # after the solver: it (re)initialises Taichi
-        n0 = model.grains_per_realisation
-        view = LiveView.open(packing.box, packing.xy[:n0], packing.radius[:n0])
-        frame_every = frame_every or max(1, steps // 100)
-    on_frame = (lambda t, v, u: view.update(t, v[:n0], u[:n0])) if view else None
-    try:
-        result = solver.run(energy_every=energy_every, frame_every=frame_every,
-                            progress=Progress(scene.name, progress), on_frame=on_frame)
-    finally:
-        if view is not None:
-            view.close()
-    if dt > dt_crit:                       # too few steps to see it grow is no licence to write it
-        what = (f"[run] time_step {dt:.4g} s" if scene.run.time_step
-                else f"[run] dt_safety {scene.run.dt_safety:g}")
-        raise SimulationError(f"{what} is above the critical time step {dt_crit:.4g} s: the run is "
-                              f"unstable even where it has not blown up yet; lower it below "
-                              f"{'the critical step' if scene.run.time_step else '1'}")
-    summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
-    summary["wall_time"] = {"model": t_model, **result.wall,
-                            "simulation_total": time.perf_counter() - t0}
-    return Simulation(scene, packing, model, result, summary)
+# ----------------------------------------------------------------------------------------------
+# The method: model, time step, propagation
 
 
 def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progress: bool = True,
@@ -129,26 +67,251 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: --out must be a folder, and this is a file")
     sim = simulate(scene, progress=progress, threads=threads, show=show)
-    summary = sim.summary
+    summary, wall = sim.summary, sim.summary["wall_time"]
     t0 = time.perf_counter()
-    _write(out, scene, sim.packing, sim.model, sim.result)
-    summary["wall_time"]["write"] = time.perf_counter() - t0
+    write_run_folder(out, scene, sim.packing, sim.model, sim.result)
+    wall["write"] = time.perf_counter() - t0
     save_json(out / "summary.json", summary)
-
     if fit and scene.fit is not None:
         t0 = time.perf_counter()
         fit_run(out, config=scene.fit)
-        summary["wall_time"]["fit"] = time.perf_counter() - t0
-    if render and importlib.util.find_spec("taichigran.viz.movie") is not None:
+        wall["fit"] = time.perf_counter() - t0
+    if render:
         t0 = time.perf_counter()
         render_run(out, progress=progress)
-        summary["wall_time"]["render"] = time.perf_counter() - t0
+        wall["render"] = time.perf_counter() - t0
     save_json(out / "summary.json", summary)
     return summary
 
 
+def simulate(scene, *, progress: bool = False, threads: int | None = None,
+             show: bool = False) -> Simulation:
+    """Build and run `scene` without writing anything; `show`: a live window where a display exists."""
+    packing, model, dt, dt_crit, steps, t_model = prepare(scene)
+    arch, threads = _arch_and_threads(scene, model, threads)
+    t0 = time.perf_counter()
+    solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
+                    arch=arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
+                    dt_critical=dt_crit, serial=arch == "cpu" and threads == 1)
+    result = propagate(solver, scene, model, dt, steps, progress=progress, show=show)
+    refuse_unstable(scene, dt, dt_crit)
+    summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
+    summary["wall_time"] = {"model": t_model, **result.wall,
+                            "simulation_total": time.perf_counter() - t0}
+    return Simulation(scene, packing, model, result, summary)
+
+
+def prepare(scene):
+    """Packing, model, time step and step count, checked: (packing, model, dt, dt_crit, steps, seconds)."""
+    t0 = time.perf_counter()
+    model = build_model(scene)
+    omega = model.omega_max()              # rad/s, the highest frequency of the model
+    dt, dt_crit, steps = time_step(scene, omega)
+    check_source(scene, omega, dt, dt_crit)
+    check_fit_geometry(scene, model)
+    return model.packing, model, dt, dt_crit, steps, time.perf_counter() - t0
+
+
+def build_model(scene):
+    """The packing of each realisation (seed, seed + 1, ...) and its contact network, merged side by
+    side into one model."""
+    models = []
+    for r in range(scene.run.realisations):
+        p = dataclasses.replace(scene.packing, seed=scene.packing.seed + r)
+        models.append(model_mod.build_model(scene, build_packing(p, scene.material.diameter)))
+    return model_mod.merge(models)
+
+
+def time_step(scene, omega: float) -> tuple[float, float, int]:
+    """dt = dt_safety x the model's critical step 2 / omega_max (or [run] time_step), the critical step
+    (s), and the number of steps covering the duration."""
+    dt_crit = 2 / omega
+    dt = scene.run.time_step or scene.run.dt_safety * dt_crit
+    if scene.run.duration < dt:
+        raise UserError(f"{scene.path}: [run] duration: {scene.run.duration:g} s is shorter than one "
+                        f"time step ({dt:.3g} s = dt_safety x critical step {dt_crit:.3g} s)")
+    return dt, dt_crit, int(math.ceil(scene.run.duration / dt))
+
+
+def check_source(scene, omega: float, dt: float, dt_crit: float) -> None:
+    """The source frequency must lie below the highest the model carries, omega_max / 2 pi; a warning
+    when a source period spans fewer than 10 steps."""
+    f_max = omega / (2 * math.pi)
+    if scene.source.frequency > f_max:
+        raise UserError(f"{scene.path}: [source] frequency: {scene.source.frequency:g} Hz is above the "
+                        f"highest frequency the packing carries ({f_max:.4g} Hz): nothing would propagate")
+    if 1 / scene.source.frequency < 10 * dt <= 10 * dt_crit:
+        print(f"taichigran: warning: a source period is only {1 / scene.source.frequency / dt:.1f} time "
+              f"steps; lower [run] dt_safety or time_step for a resolved wavelet", file=sys.stderr)
+
+
+def check_fit_geometry(scene, model) -> None:
+    """What the [fit] will need, checked before anything runs: receivers, none on the source grain."""
+    if scene.fit is None:
+        return
+    if len(model.receiver_ids) == 0:
+        raise UserError(f"{scene.path}: [fit] needs at least one [[receivers]] entry")
+    if np.any(model.receiver_ids[model.realisation[model.receiver_ids] == 0] == model.source_id):
+        raise UserError(f"{scene.path}: [fit]: a receiver sits on the source grain (distance 0); "
+                        f"move it at least one grain away")
+
+
+def _arch_and_threads(scene, model, threads):
+    """The arch this machine has (the CPU when the asked one is missing) and the CPU threads: one
+    below ONE_THREAD_BELOW grains unless asked."""
+    arch = resolve_arch(scene.run.arch)
+    if arch != scene.run.arch:
+        print(f"taichigran: arch {scene.run.arch} is not available here; running on the CPU",
+              file=sys.stderr)
+    if threads is None and arch == "cpu":
+        threads = 1 if model.n < ONE_THREAD_BELOW else None
+    return arch, threads
+
+
+def propagate(solver, scene, model, dt: float, steps: int, *, progress: bool, show: bool):
+    """The time loop (solver.run), sampling the energy budget and the wavefield frames; `show`: a live
+    window fed with the frames of realisation 0."""
+    energy_every = max(1, steps // scene.output.energy_samples)
+    fi = scene.output.frame_interval
+    frame_every = max(1, int(round(fi / dt))) if fi else 0
+    view = None
+    if show:                               # after the solver: it (re)initialises Taichi
+        n0, packing = model.grains_per_realisation, model.packing
+        view = LiveView.open(packing.box, packing.xy[:n0], packing.radius[:n0])
+        frame_every = frame_every or max(1, steps // 100)
+    on_frame = (lambda t, v, u: view.update(t, v[:n0], u[:n0])) if view else None
+    try:
+        return solver.run(energy_every=energy_every, frame_every=frame_every,
+                          progress=Progress(scene.name, progress), on_frame=on_frame)
+    finally:
+        if view is not None:
+            view.close()
+
+
+def refuse_unstable(scene, dt: float, dt_crit: float) -> None:
+    """A step above the critical one is unstable even where the run has not blown up yet."""
+    if dt > dt_crit:
+        what = (f"[run] time_step {dt:.4g} s" if scene.run.time_step
+                else f"[run] dt_safety {scene.run.dt_safety:g}")
+        raise SimulationError(f"{what} is above the critical time step {dt_crit:.4g} s: the run is "
+                              f"unstable even where it has not blown up yet; lower it below "
+                              f"{'the critical step' if scene.run.time_step else '1'}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The summary: theory against measurement, the energy budget, the model as built
+
+
+def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
+    mat = scene.material
+    m0 = float(np.median(model.mass))
+    theory_speeds = lattice_theory(scene, m0, dt)
+    measured = measure_speeds(scene, packing, model, result, theory_speeds, dt_crit)
+    return {
+        "units": "SI: m, s, kg, N, J (per thickness as modelled), Hz",
+        "scene": scene.to_dict(),
+        "scene_file": scene.path,
+        "versions": _versions(),
+        "arch": solver.arch, "precision": scene.run.precision, "threads": result.threads,
+        "grains": model.n, "contacts": model.n_contacts, "realisations": scene.run.realisations,
+        "mean_coordination": float(2 * model.n_contacts / model.n),
+        "packing": _packing_statistics(model, mat.normal_stiffness),
+        "grain_mass": m0,
+        "box": list(packing.box),
+        "boundary_grains": int(np.count_nonzero(model.boundary)),
+        "boundary_model": _boundary_text(scene, model),
+        "layer_grains_added": _layer_grains_added(model) if scene.boundary.kind == "layer" else 0,
+        "source_grain": int(model.source_id), "source_xy": packing.xy[model.source_id].tolist(),
+        "receiver_grains": model.receiver_ids.tolist(),
+        "dt": dt, "dt_critical": dt_crit,
+        "dt_critical_lattice_theory": theory.critical_dt(mat.normal_stiffness, m0),
+        "dt_safety": scene.run.dt_safety, "steps": steps, "duration_simulated": steps * dt,
+        "theory": theory_speeds,
+        "measured": measured,
+        "energy": energy_balance(result.energy),
+        "contacts_opened": {"contact_steps": result.opened_contact_steps,
+                            "note": "contact law only: steps x contacts stretched past their overlap"},
+        "max_displacement_over_diameter": result.max_displacement / mat.diameter,
+        "model_choices": _model_choices(scene, model, result),
+    }
+
+
+def lattice_theory(scene, m0: float, dt: float) -> dict:
+    """Eq. 10 speeds and the lattice's phase and group velocities at the source frequency along the
+    source direction (P) and across it (S), with and without the time discretisation (m/s; None where
+    the normal-spring dispersion relation does not apply, i.e. with shear springs)."""
+    mat, src = scene.material, scene.source
+    vp, vs = theory.eq10_speeds(mat.diameter, mat.normal_stiffness, m0, mat.shear_stiffness)
+    theta = math.atan2(src.direction[1], src.direction[0])
+    nan = {"phase": math.nan, "group": math.nan}
+    if mat.shear_stiffness > 0:            # the dispersion relation here is that of normal springs only
+        gp = gs = gp_dt = nan
+    else:
+        kn, d, f = mat.normal_stiffness, mat.diameter, src.frequency
+        gp = theory.group_velocity(f, theta, kn, m0, d, "P")
+        gs = theory.group_velocity(f, theta + math.pi / 2, kn, m0, d, "S")
+        gp_dt = theory.group_velocity(f, theta, kn, m0, d, "P", dt=dt)
+    return {
+        "vp_eq10": vp, "vs_eq10": vs,
+        "vp_group_source_frequency": _finite(gp["group"]), "vs_group_source_frequency": _finite(gs["group"]),
+        "vp_group_source_frequency_with_dt": _finite(gp_dt["group"]),
+        "vp_phase_source_frequency": _finite(gp["phase"]), "vs_phase_source_frequency": _finite(gs["phase"]),
+        "direction_deg": math.degrees(theta),
+        "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi),
+    }
+
+
+def measure_speeds(scene, packing, model, result, theory_speeds: dict, dt_crit: float) -> dict:
+    """P and S speeds from the first arrivals at the receivers of realisation 0 (analysis.arrivals)."""
+    src = scene.source
+    first = model.realisation[model.receiver_ids] == 0
+    return arrivals.measure(result.t, result.traces[first], packing.xy[model.receiver_ids[first]],
+                            packing.xy[model.source_id], src.direction, src.delay, src.frequency,
+                            (theory_speeds["vp_eq10"], theory_speeds["vs_eq10"]),
+                            box=packing.box if scene.boundary.kind == "rigid" else None,
+                            f_max=1 / (math.pi * dt_crit))    # the model's own omega_max / 2 pi
+
+
+def energy_balance(e: dict) -> dict:
+    """Final energies (J) and the largest error of source work = kinetic + potential + absorbed,
+    relative to the largest source work."""
+    budget = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
+    work = float(np.max(np.abs(e["source_work"]))) if len(e["source_work"]) else 0.0
+    return {
+        "source_work": float(e["source_work"][-1]), "kinetic": float(e["kinetic"][-1]),
+        "potential": float(e["potential"][-1]), "absorbed": float(e["absorbed"][-1]),
+        "balance_error_relative": float(np.max(np.abs(budget)) / work) if work > 0 else 0.0,
+    }
+
+
+def _model_choices(scene, model, result) -> dict:
+    """What the model as built includes and leaves out (docs/model.md, 'The model as built')."""
+    mat = scene.material
+    return {
+        "contact_law": mat.contact_law, "rotation": model.rotation, "damping_in_pass": model.damped,
+        "wall_springs": model.walls, "linearised_geometry": True,
+        "linearised_geometry_ok": result.max_displacement / mat.diameter < 1e-3,
+        "neighbour_search_in_loop": False, "lattice_normals_compiled_in": model.lattice,
+        "uniform_mass_compiled_in": bool(np.all(model.mass == model.mass[0])),
+        "steps_per_launch": scene.run.steps_per_launch, "threads": result.threads or "all",
+        "gravity": False,
+    }
+
+
+def _versions() -> dict:
+    import taichi as ti
+
+    return {"taichigran": __version__, "taichi": ".".join(map(str, ti.__version__)),
+            "numpy": np.__version__, "python": platform.python_version()}
+
+
 def _finite(x):
     return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _layer_grains_added(model) -> int:
+    """Grains of the graded layer in realisation 0."""
+    return int(np.count_nonzero((model.boundary == 1) & (model.realisation == 0)))
 
 
 def _boundary_text(scene, model) -> str:
@@ -164,7 +327,7 @@ def _boundary_text(scene, model) -> str:
                    " = sqrt(Kn m) with the disk mass; tangential c / sqrt(3)"))
     if b.kind == "layer":
         return (f"graded damping layer of {b.layer_grains} grains outside the "
-                f"region on every side ({int(np.count_nonzero((model.boundary == 1) & (model.realisation == 0)))} grains added): "
+                f"region on every side ({_layer_grains_added(model)} grains added): "
                 f"mass-proportional gamma = {b.layer_damping:g} sqrt(Kn/m) "
                 f"(d/L)^{b.layer_power:g}, then dashpots c = "
                 f"{model.dashpot_coefficient:.4g} kg/s = sqrt(Kn m) on its outermost grains")
@@ -172,8 +335,7 @@ def _boundary_text(scene, model) -> str:
 
 
 def _packing_statistics(model, normal_stiffness) -> dict:
-    """Porosity, coordination, rattlers and sizes of realisation 0 (taichigran.disorder)."""
-
+    """Porosity, coordination, rattlers and sizes of realisation 0 (geometry.disorder.statistics)."""
     n0, p = model.grains_per_realisation, model.packing
     keep = np.all(p.contacts < n0, axis=1)
     first = Packing(xy=p.xy[:n0], radius=p.radius[:n0], contacts=p.contacts[keep],
@@ -183,115 +345,33 @@ def _packing_statistics(model, normal_stiffness) -> dict:
     return stats
 
 
-def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
-    import taichi as ti
-
-    mat, src = scene.material, scene.source
-    m0 = float(np.median(model.mass))
-    vp, vs = theory.eq10_speeds(mat.diameter, mat.normal_stiffness, m0, mat.shear_stiffness)
-    theta = math.atan2(src.direction[1], src.direction[0])
-    nan = {"phase": math.nan, "group": math.nan}
-    if mat.shear_stiffness > 0:            # the dispersion relation here is that of normal springs only
-        gp = gs = gp_dt = nan
-    else:
-        gp = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter, "P")
-        gs = theory.group_velocity(src.frequency, theta + math.pi / 2, mat.normal_stiffness, m0,
-                                   mat.diameter, "S")
-        gp_dt = theory.group_velocity(src.frequency, theta, mat.normal_stiffness, m0, mat.diameter,
-                                      "P", dt=dt)
-    first = model.realisation[model.receiver_ids] == 0         # speeds from realisation 0
-    rec_xy = packing.xy[model.receiver_ids[first]]
-    src_xy = packing.xy[model.source_id]
-    measured = arrivals.measure(result.t, result.traces[first], rec_xy, src_xy, src.direction, src.delay,
-                                src.frequency, (vp, vs),
-                                box=packing.box if scene.boundary.kind == "rigid" else None,
-                                f_max=1 / (math.pi * dt_crit))    # the model's own omega_max / 2 pi
-    e = result.energy
-    budget = e["kinetic"] + e["potential"] + e["absorbed"] - e["source_work"]
-    work = float(np.max(np.abs(e["source_work"]))) if len(e["source_work"]) else 0.0
-    return {
-        "units": "SI: m, s, kg, N, J (per thickness as modelled), Hz",
-        "scene": scene.to_dict(),
-        "scene_file": scene.path,
-        "versions": {"taichigran": __version__, "taichi": ".".join(map(str, ti.__version__)),
-                     "numpy": np.__version__, "python": platform.python_version()},
-        "arch": solver.arch, "precision": scene.run.precision, "threads": result.threads,
-        "grains": model.n, "contacts": model.n_contacts, "realisations": scene.run.realisations,
-        "mean_coordination": float(2 * model.n_contacts / model.n),
-        "packing": _packing_statistics(model, mat.normal_stiffness),
-        "grain_mass": m0,
-        "box": list(packing.box),
-        "boundary_grains": int(np.count_nonzero(model.boundary)),
-        "boundary_model": _boundary_text(scene, model),
-        "layer_grains_added": int(np.count_nonzero((model.boundary == 1) & (model.realisation == 0)))
-        if scene.boundary.kind == "layer"
-        else 0,
-        "source_grain": int(model.source_id), "source_xy": src_xy.tolist(),
-        "receiver_grains": model.receiver_ids.tolist(),
-        "dt": dt, "dt_critical": dt_crit,
-        "dt_critical_lattice_theory": theory.critical_dt(mat.normal_stiffness, m0),
-        "dt_safety": scene.run.dt_safety, "steps": steps, "duration_simulated": steps * dt,
-        "theory": {
-            "vp_eq10": vp, "vs_eq10": vs,
-            "vp_group_source_frequency": _finite(gp["group"]),
-            "vs_group_source_frequency": _finite(gs["group"]),
-            "vp_group_source_frequency_with_dt": _finite(gp_dt["group"]),
-            "vp_phase_source_frequency": _finite(gp["phase"]),
-            "vs_phase_source_frequency": _finite(gs["phase"]),
-            "direction_deg": math.degrees(theta),
-            "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi),
-        },
-        "measured": measured,
-        "energy": {
-            "source_work": float(e["source_work"][-1]), "kinetic": float(e["kinetic"][-1]),
-            "potential": float(e["potential"][-1]), "absorbed": float(e["absorbed"][-1]),
-            "balance_error_relative": float(np.max(np.abs(budget)) / work) if work > 0 else 0.0,
-        },
-        "contacts_opened": {"contact_steps": result.opened_contact_steps,
-                            "note": "contact law only: steps x contacts stretched past their overlap"},
-        "max_displacement_over_diameter": result.max_displacement / mat.diameter,
-        "model_choices": {
-            "contact_law": mat.contact_law,
-            "rotation": model.rotation,
-            "damping_in_pass": model.damped,
-            "wall_springs": model.walls,
-            "linearised_geometry": True,
-            "linearised_geometry_ok": result.max_displacement / mat.diameter < 1e-3,
-            "neighbour_search_in_loop": False,
-            "lattice_normals_compiled_in": model.lattice,
-            "uniform_mass_compiled_in": bool(np.all(model.mass == model.mass[0])),
-            "steps_per_launch": scene.run.steps_per_launch,
-            "threads": result.threads or "all",
-            "gravity": False,
-        },
-    }
+# ----------------------------------------------------------------------------------------------
+# The run folder and the printed summary
 
 
-def _write(out: Path, scene, packing, model, result):
+def write_run_folder(out: Path, scene, packing, model, result) -> None:
     """traces.npz (every receiver of every realisation), energy.npz (all realisations together),
-    frames.npz (realisation 0)."""
+    frames.npz (realisation 0), through io.runfolder."""
     per = [g for g, grp in enumerate(scene.receivers) for _ in grp.positions]
     asked = np.array([p for grp in scene.receivers for p in grp.positions]).reshape(-1, 2)
     reps = scene.run.realisations
     rec_real = model.realisation[model.receiver_ids]
     src_of = model.source_ids[rec_real]
     rec_xy = packing.xy[model.receiver_ids].reshape(-1, 2)
-    src_xy = packing.xy[model.source_id]
     local_xy = rec_xy - model.offsets[rec_real]            # each realisation in its own frame
-    save_npz(out / "traces.npz", t=result.t, velocity=result.traces,
-             receiver_xy=np.tile(asked, (reps, 1)), receiver_grain_xy=local_xy,
-             receiver_ids=model.receiver_ids, receiver_group=np.tile(np.array(per, np.int64), reps),
-             receiver_distance=np.linalg.norm(rec_xy - packing.xy[src_of], axis=1),
-             realisation=rec_real, source_xy=src_xy, source_id=model.source_id,
-             frequency=scene.source.frequency)
-    save_npz(out / "energy.npz", **result.energy)
+    write_arrays(out, "traces.npz", t=result.t, velocity=result.traces,
+                 receiver_xy=np.tile(asked, (reps, 1)), receiver_grain_xy=local_xy,
+                 receiver_ids=model.receiver_ids, receiver_group=np.tile(np.array(per, np.int64), reps),
+                 receiver_distance=np.linalg.norm(rec_xy - packing.xy[src_of], axis=1),
+                 realisation=rec_real, source_xy=packing.xy[model.source_id], source_id=model.source_id,
+                 frequency=scene.source.frequency)
+    write_arrays(out, "energy.npz", **result.energy)
     if result.frames is not None:
         n0 = model.grains_per_realisation
-        first = model.receiver_ids[rec_real == 0]
-        save_npz(out / "frames.npz", t=result.frames["t"],
-                 velocity=result.frames["velocity"][:, :n0], displacement=result.frames["displacement"][:, :n0],
-                 xy=packing.xy[:n0], radius=packing.radius[:n0], boundary=model.boundary[:n0],
-                 source_id=model.source_id, receiver_ids=first, box=np.array(packing.box))
+        write_arrays(out, "frames.npz", t=result.frames["t"], velocity=result.frames["velocity"][:, :n0],
+                     displacement=result.frames["displacement"][:, :n0], xy=packing.xy[:n0],
+                     radius=packing.radius[:n0], boundary=model.boundary[:n0], source_id=model.source_id,
+                     receiver_ids=model.receiver_ids[rec_real == 0], box=np.array(packing.box))
 
 
 def format_summary(s: dict, out: Path) -> str:
