@@ -1,0 +1,124 @@
+"""The ensemble of a run (issue 16): the coherent field of its traces, the velocity a fit of a
+disordered packing uses, and intervals of the fit that see the realisation-to-realisation scatter.
+
+- `measure_run`: P and S phase and group velocity and the extinction length l_ext of the coherent
+  field (`taichigran.analysis.coherent`) from a run's traces and scene, for summary.json.
+- `fit_velocity`: the transport velocity for the fit of a packing other than the perfect lattice,
+  the coherent P wave's group velocity (m/s) where it was measured.
+- `realisation_interval`: a fit's interval widened by the jackknife over realisations
+  (`taichigran.analysis.uncertainty`): l is fitted to the average over the realisations kept,
+  leaving one realisation (or one of 16 blocks) out at a time.
+- `coverage_check`: the calibration of those intervals on a large ensemble: intervals from small
+  subsets (4 realisations) against the whole ensemble's l.
+
+Units: SI (m, s, m/s, Hz).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from taichigran.analysis import coherent
+from taichigran.analysis.uncertainty import combine, coverage, jackknife, subsets
+
+SPEED_BRACKET = (0.5, 1.05)     # each wave's window speeds, in units of its Eq. 10 speed
+METHOD = ("coherent field (the realisation average at each receiver), per wave on the rays within "
+          "22.5 degrees of the force (P, radial) or its normal (S, transverse): phase and group "
+          "velocity at the source frequency from the phase of its spectrum against distance, l_ext "
+          "from its amplitude's decay beyond 2D spreading, exp(-r / 2 l_ext); jackknife intervals")
+
+
+def is_perfect_lattice(scene: dict) -> bool:
+    """A hexagonal packing without vacancies: no scatterers (its one realisation is its ensemble)."""
+    packing = scene.get("packing") or {}
+    return packing.get("kind", "hexagonal") == "hexagonal" and not packing.get("vacancy_fraction")
+
+
+def measure_run(traces: dict, scene: dict, theory: dict, box=None) -> dict:
+    """The coherent field of a run: {"method", "deterministic", "realisations", "P": {...}, "S": {...}}
+    (each wave as `coherent.CoherentWave.to_dict`). traces: traces.npz's arrays; scene: the scene
+    as resolved (summary.json "scene"); theory: summary.json "theory" (Eq. 10 speeds bracket the
+    windows); box (x0, y0, x1, y1) m: rigid walls end the windows before their first echo."""
+    src = scene["source"]
+    lo, hi = SPEED_BRACKET
+    speeds = {w: (lo * theory[key], hi * theory[key]) for w, key in (("P", "vp_eq10"), ("S", "vs_eq10"))
+              if theory.get(key)}
+    n_traces = len(traces["receiver_distance"])
+    realisation = np.asarray(traces.get("realisation", np.zeros(n_traces, int)))
+    rigid = (scene.get("boundary") or {}).get("kind") == "rigid"
+    deterministic = is_perfect_lattice(scene)
+    waves = coherent.measure(traces["t"], traces["velocity"], realisation=realisation,
+                             receiver_xy=traces["receiver_xy"], receiver_distance=traces["receiver_distance"],
+                             source_xy=traces["source_xy"], direction=src["direction"],
+                             frequency=src["frequency"], delay=src["delay"], speeds=speeds,
+                             box=box if rigid else None, deterministic=deterministic)
+    return {"method": METHOD, "deterministic": deterministic, "realisations": int(np.unique(realisation).size),
+            **{w: c.to_dict() for w, c in waves.items()}}
+
+
+def fit_velocity(summary: dict):
+    """(v m/s, interval, label) for the fit: the coherent P group velocity of summary["coherent"] for
+    a packing other than the perfect lattice; (None, None, why not) where there is none."""
+    if is_perfect_lattice(summary.get("scene") or {}):
+        return None, None, "perfect lattice: its own dispersion relation gives the velocity"
+    p = (summary.get("coherent") or {}).get("P") or {}
+    v = p.get("group_velocity")
+    if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+        notes = "; ".join(p.get("notes") or []) or "no coherent measurement in summary.json"
+        return None, None, f"no measured P group velocity ({notes})"
+    return float(v), p.get("group_velocity_interval"), "coherent"
+
+
+def per_realisation(idx, realisation):
+    """The traces `idx` of one receiver group split by realisation: a list of index arrays."""
+    idx = np.asarray(idx)
+    real = np.asarray(realisation)[idx]
+    return [idx[real == k] for k in np.unique(real)]
+
+
+def realisation_interval(fit_l, n, value, profile, confidence=0.95) -> dict:
+    """The interval of l = `value` (m) widened by the realisation scatter.
+
+    fit_l(keep) -> l (m, NaN: no result) fits the average over realisations `keep`; profile: the
+    misfit-profile interval of the fit of all n. Returns {"interval": (low, high) m, the profile and
+    the jackknife combined, "realisations": the jackknife (uncertainty.Spread.to_dict)}."""
+    spread = jackknife(fit_l, n, confidence=confidence) if n > 1 else None
+    if spread is None or not math.isfinite(spread.se):
+        why = "one realisation" if n < 2 else "a leave-out fit had no result"
+        return {"interval": list(profile), "realisations": {"n_units": int(n), "method": "none", "note":
+                f"{why}: the interval leaves out the realisation-to-realisation scatter"}}
+    return {"interval": list(combine(value, profile, spread, confidence)), "realisations": spread.to_dict()}
+
+
+def coverage_check(fit_group, n, *, size=4, count=None, confidence=0.95, seed=0) -> dict:
+    """How often intervals from `size`-realisation subsets cover the n-realisation l.
+
+    fit_group(keep) -> (l, (low, high)) fits the average over realisations `keep` (the profile
+    interval). Subsets: the n // size disjoint ones, then random ones up to `count`. Returns the
+    reference l and, for the profile interval, the jackknife alone and the two combined, the
+    coverage (`uncertainty.coverage`)."""
+    cache = {}
+
+    def fitted(keep):
+        key = tuple(int(k) for k in keep)
+        if key not in cache:
+            cache[key] = fit_group(np.asarray(keep))
+        return cache[key]
+
+    reference = fitted(np.arange(n))[0]
+
+    def spread(idx):
+        return jackknife(lambda i: fitted(idx[i])[0], len(idx), confidence=confidence)
+
+    def combined(idx):
+        value, profile = fitted(idx)
+        return tuple(combine(value, profile, spread(idx), confidence))
+
+    sets = subsets(n, size, count=count, seed=seed)
+    values = np.array([fitted(s)[0] for s in sets], float)
+    return {"reference": reference, "n_realisations": int(n), "subset_size": int(size), "subsets": len(sets),
+            "subset_l": [float(np.nanmin(values)), float(np.nanmedian(values)), float(np.nanmax(values))],
+            "profile": coverage(lambda s: fitted(s)[1], reference, sets),
+            "jackknife": coverage(lambda s: spread(s).interval, reference, sets),
+            "combined": coverage(combined, reference, sets)}

@@ -1,0 +1,73 @@
+"""The run-level ensemble helpers (analysis/ensemble.py): the coherent field of a run's traces, the
+fit's measured velocity, realisation-aware intervals and their coverage check."""
+import math
+
+import numpy as np
+import pytest
+from test_coherent import DELAY, F0, chain, ensemble
+
+from taichigran.analysis import ensemble as ens
+
+LATTICE = {"packing": {"kind": "hexagonal", "vacancy_fraction": 0.0}}
+VACANCIES = {"packing": {"kind": "hexagonal", "vacancy_fraction": 0.15}}
+
+
+def test_perfect_lattice_is_recognised():
+    assert ens.is_perfect_lattice(LATTICE) and ens.is_perfect_lattice({})
+    assert not ens.is_perfect_lattice(VACANCIES)
+    assert not ens.is_perfect_lattice({"packing": {"kind": "random"}})
+
+
+def test_measure_run_reads_a_run_folders_arrays():
+    vel, cols = ensemble(8, 0.3, seed=2, waves=("P",))
+    traces = {"t": np.arange(vel.shape[1]) * 0.05e-6, "velocity": vel, "realisation": cols["realisation"],
+              "receiver_xy": cols["receiver_xy"] + 20e-3, "receiver_distance": cols["receiver_distance"],
+              "source_xy": np.array([20e-3, 20e-3])}
+    scene = {**VACANCIES, "source": {"direction": [1.0, 0.0], "frequency": F0, "delay": DELAY},
+             "boundary": {"kind": "absorbing"}}
+    out = ens.measure_run(traces, scene, {"vp_eq10": 1800.0, "vs_eq10": 1300.0})
+    assert out["realisations"] == 8 and not out["deterministic"]
+    assert out["P"]["phase_velocity"] == pytest.approx(chain(F0, 800e3)[0], rel=0.03)
+    summary = {"scene": scene, "coherent": out}
+    v, interval, label = ens.fit_velocity(summary)
+    assert label == "coherent" and interval[0] <= v <= interval[1]
+    assert v == pytest.approx(chain(F0, 800e3)[1], rel=0.15)
+
+
+def test_fit_velocity_says_why_there_is_none():
+    assert ens.fit_velocity({"scene": LATTICE})[0] is None
+    v, _, why = ens.fit_velocity({"scene": VACANCIES, "coherent": {"P": {"group_velocity": None,
+                                                                           "notes": ["below the noise"]}}})
+    assert v is None and "below the noise" in why
+    assert "no coherent measurement" in ens.fit_velocity({"scene": VACANCIES})[2]
+
+
+def test_per_realisation_splits_a_group():
+    parts = ens.per_realisation([0, 1, 4, 5], [0, 1, 1, 1, 0, 1])
+    assert [p.tolist() for p in parts] == [[0, 4], [1, 5]]
+
+
+def test_realisation_interval_widens_the_profile():
+    x = np.array([1.0, 1.3, 0.8, 1.1])
+    out = ens.realisation_interval(lambda keep: x[keep].mean(), 4, x.mean(), (1.02, 1.08))
+    lo, hi = out["interval"]
+    assert lo < 1.02 and hi > 1.08 and out["realisations"]["n_units"] == 4
+    one = ens.realisation_interval(lambda keep: 1.0, 1, 1.0, (0.9, 1.1))
+    assert one["interval"] == [0.9, 1.1] and "one realisation" in one["realisations"]["note"]
+
+
+def test_coverage_check_finds_the_profile_too_narrow():
+    """l of a subset = the mean of its realisations' values (log-normal scatter 30 %), with a
+    'profile' interval of +-2 %: the profile alone covers the 64-value rarely, combined nearly
+    always."""
+    x = np.random.default_rng(4).lognormal(0.0, 0.3, 64)
+
+    def fit_group(keep):
+        v = float(x[keep].mean())
+        return v, (0.98 * v, 1.02 * v)
+
+    out = ens.coverage_check(fit_group, 64, size=4, count=80, seed=2)
+    assert out["subsets"] == 80 and out["reference"] == pytest.approx(x.mean())
+    assert out["profile"]["coverage"] < 0.3
+    assert out["combined"]["coverage"] >= 0.9
+    assert out["jackknife"]["n"] == 80 and math.isfinite(out["subset_l"][1])
