@@ -19,7 +19,7 @@ from taichigran.errors import SimulationError, UserError
 from taichigran.io.runfolder import load_fit
 from taichigran.physics.absorber import DEFAULT_POWER
 from taichigran.pipeline import absorption, api, bench, inspect_packing, run_scene, sweep
-from taichigran.viz import figures, movie
+from taichigran.viz import figures, fit_plot, movie
 
 FIELDS = ("vmag", "vx", "vy", "umag", "ux", "uy")
 
@@ -72,7 +72,7 @@ def scene_verb(args) -> int:
                   progress=not args.quiet, show=args.show, **overrides)
     print(run_scene.format_summary(run.summary, run.folder))
     if "fit" in run.summary["wall_time"]:
-        print(fit_run_mod.format_table(load_fit(run.folder)))
+        print(fit_plot.format_table(load_fit(run.folder)))
     return 0
 
 
@@ -101,8 +101,8 @@ def add_fit(sub):
 def fit_verb(args) -> int:
     result = fit_run_mod.fit_run(args.run_dir, model=args.model, velocity=args.velocity,
                                  window=args.window, smoothing=args.smoothing,
-                                 fit_absorption=True if args.fit_absorption else None)
-    print(fit_run_mod.format_table(result))
+                                 fit_absorption=True if args.fit_absorption else None, plot=fit_plot.plot_fit)
+    print(fit_plot.format_table(result))
     print(f"wrote {Path(args.run_dir) / 'fit.json'} and fit.png ({result['wall_time']:.2f} s)")
     return 0
 

@@ -1,5 +1,5 @@
-"""Mean-free-path inversion (rte.fit) on synthetic Eq. 2 envelopes, and the run-folder
-post-processor (fitting.fit_run, the [fit] table, the `fit` verb) on synthetic run folders."""
+"""Mean-free-path inversion (inversion.fit) on synthetic Eq. 2 envelopes, and the run-folder
+post-processor (fit_run.fit_run, the [fit] table, the `fit` verb, fit.png) on synthetic run folders."""
 import dataclasses
 import json
 import math
@@ -9,9 +9,10 @@ import pytest
 
 from taichigran import cli
 from taichigran.analysis import fit_run as fitting
-from taichigran.analysis import rte
+from taichigran.analysis import inversion, rte
 from taichigran.config.fit import FitConfig, parse_fit_table
 from taichigran.errors import UserError
+from taichigran.viz import fit_plot
 
 L, V, R = 0.7e-3, 1000.0, 7e-3          # m, m/s, m
 DT = 0.25e-6
@@ -30,7 +31,7 @@ def samples(r, l=L, v=V, b=0.0, t=T):
 
 @pytest.mark.parametrize("smoothing", [None, SMOOTH])
 def test_noise_free_recovery(smoothing):
-    f = rte.fit(T, 5.0 * samples(R), velocity=V, distance=R, smoothing=smoothing)
+    f = inversion.fit(T, 5.0 * samples(R), velocity=V, distance=R, smoothing=smoothing)
     assert f.ok and not f.at_bound
     assert abs(f.mean_free_path / L - 1) < 1e-3
     assert f.interval[0] <= f.mean_free_path <= f.interval[1]
@@ -40,7 +41,7 @@ def test_noise_free_recovery(smoothing):
 
 def test_joint_fit_of_two_distances():
     e = np.stack([samples(7e-3), 0.5 * samples(14e-3)])
-    f = rte.fit(T, e, velocity=V, distance=[7e-3, 14e-3], smoothing=SMOOTH, common_source=False)
+    f = inversion.fit(T, e, velocity=V, distance=[7e-3, 14e-3], smoothing=SMOOTH, common_source=False)
     assert abs(f.mean_free_path / L - 1) < 1e-3
     assert len(f.log_source) == 2
     assert f.log_source[1] - f.log_source[0] == pytest.approx(math.log(0.5), abs=1e-3)
@@ -48,7 +49,7 @@ def test_joint_fit_of_two_distances():
 
 def test_absorption_recovered():
     b = 3e4
-    f = rte.fit(T, samples(R, b=b), velocity=V, distance=R, smoothing=SMOOTH, fit_absorption=True)
+    f = inversion.fit(T, samples(R, b=b), velocity=V, distance=R, smoothing=SMOOTH, fit_absorption=True)
     assert abs(f.mean_free_path / L - 1) < 1e-3
     assert abs(f.absorption / b - 1) < 1e-3
 
@@ -57,7 +58,7 @@ def test_noisy_interval_covers_truth():
     rng = np.random.default_rng(12345)
     covered, errors = 0, []
     for _ in range(10):
-        f = rte.fit(T, samples(R) * rng.lognormal(0.0, 0.5, T.size), velocity=V, distance=R,
+        f = inversion.fit(T, samples(R) * rng.lognormal(0.0, 0.5, T.size), velocity=V, distance=R,
                     smoothing=SMOOTH)
         assert f.ok
         covered += f.interval[0] <= L <= f.interval[1]
@@ -69,51 +70,51 @@ def test_noisy_interval_covers_truth():
 
 def test_box_data_free_space_biased_low_box_model_right():
     e = rte.box_energy_density(REC, T, L, V, SRC, BOX, window=DT)
-    free = rte.fit(T, e, velocity=V, distance=9e-3, smoothing=SMOOTH)
-    box = rte.fit(T, e, velocity=V, source=SRC, receiver=REC, box=BOX, smoothing=SMOOTH)
+    free = inversion.fit(T, e, velocity=V, distance=9e-3, smoothing=SMOOTH)
+    box = inversion.fit(T, e, velocity=V, source=SRC, receiver=REC, box=BOX, smoothing=SMOOTH)
     assert free.mean_free_path < 0.9 * L                   # walls add late energy: looks like more scattering
     assert abs(box.mean_free_path / L - 1) < 1e-3
     assert box.model == "box" and free.model == "free"
-    # the bias grows with the window length (PHYSICS.md)
-    short = rte.fit(T, e, velocity=V, distance=9e-3, smoothing=SMOOTH, window=(17e-6, 45e-6))
+    # the bias grows with the window length (docs/model.md, 'Free-space fit of box data')
+    short = inversion.fit(T, e, velocity=V, distance=9e-3, smoothing=SMOOTH, window=(17e-6, 45e-6))
     assert free.mean_free_path < short.mean_free_path < L
 
 
 def test_wrong_velocity_moves_l():
     # far from the source the envelope constrains v l: Eq. 10's speed (27 % high) puts l low
-    f = rte.fit(T, samples(R), velocity=1.273 * V, distance=R, smoothing=SMOOTH)
+    f = inversion.fit(T, samples(R), velocity=1.273 * V, distance=R, smoothing=SMOOTH)
     assert f.mean_free_path < 0.85 * L
 
 
 def test_velocity_fitted_jointly():
-    f = rte.fit(T, samples(R), velocity=(700.0, 1400.0), distance=R, smoothing=SMOOTH)
+    f = inversion.fit(T, samples(R), velocity=(700.0, 1400.0), distance=R, smoothing=SMOOTH)
     assert abs(f.velocity / V - 1) < 1e-3
     assert abs(f.mean_free_path / L - 1) < 2e-3
     assert "velocity_fitted" in f.flags
 
 
 def test_short_window_flagged():
-    f = rte.fit(T, samples(R), velocity=V, distance=R, smoothing=SMOOTH, window=(20e-6, 30e-6))
+    f = inversion.fit(T, samples(R), velocity=V, distance=R, smoothing=SMOOTH, window=(20e-6, 30e-6))
     assert "short_window" in f.flags
     assert any("short fit window" in w for w in f.warnings)
 
 
 def test_single_scattering_regime_flagged():
     long = 15e-3                                             # l > distance
-    f = rte.fit(T, samples(R, l=long), velocity=V, distance=R, smoothing=SMOOTH)
+    f = inversion.fit(T, samples(R, l=long), velocity=V, distance=R, smoothing=SMOOTH)
     assert "single_scattering" in f.flags or f.at_bound
     rng = np.random.default_rng(3)
-    noisy = rte.fit(T, samples(R, l=long) * rng.lognormal(0, 0.5, T.size), velocity=V, distance=R,
+    noisy = inversion.fit(T, samples(R, l=long) * rng.lognormal(0, 0.5, T.size), velocity=V, distance=R,
                     smoothing=SMOOTH)
     assert not noisy.ok or {"single_scattering", "poorly_constrained"} & set(noisy.flags)
-    assert "single_scattering" not in rte.fit(T, samples(R), velocity=V, distance=R).flags
+    assert "single_scattering" not in inversion.fit(T, samples(R), velocity=V, distance=R).flags
 
 
 def test_no_scattering_runs_to_bound_and_says_so():
     # the l -> infinity limit of Eq. 2: a 1 / sqrt(v^2 t^2 - r^2) tail behind the front, no coda
     vt = V * T
     e = np.where(vt > R + V * DT, 1.0 / np.sqrt(np.maximum(vt ** 2 - R ** 2, 1e-30)), 0.0)
-    f = rte.fit(T, e, velocity=V, distance=R, smoothing=SMOOTH)
+    f = inversion.fit(T, e, velocity=V, distance=R, smoothing=SMOOTH)
     assert not f.ok and (f.at_bound or f.best > 10 * R)      # runs to (or towards) its upper bound
     assert math.isnan(f.mean_free_path) and all(math.isnan(x) for x in f.interval)
     assert "no_scattering" in f.flags
@@ -125,11 +126,11 @@ def test_no_scattering_runs_to_bound_and_says_so():
 
 def test_fit_rejects_bad_input():
     with pytest.raises(ValueError, match="uniformly"):
-        rte.fit(np.r_[T[:10], T[11:]], samples(R)[1:], velocity=V, distance=R)
+        inversion.fit(np.r_[T[:10], T[11:]], samples(R)[1:], velocity=V, distance=R)
     with pytest.raises(ValueError, match="distance"):
-        rte.fit(T, samples(R), velocity=V)
+        inversion.fit(T, samples(R), velocity=V)
     with pytest.raises(ValueError, match="usable samples"):
-        rte.fit(T, samples(R), velocity=V, distance=R, window=(1.0, 2.0))
+        inversion.fit(T, samples(R), velocity=V, distance=R, window=(1.0, 2.0))
 
 
 # ------------------------------------------------------------------------------------- run folders
@@ -191,10 +192,10 @@ def strict_json(path):
 
 def test_fit_run_absorbing(tmp_path):
     run = make_run(tmp_path / "abs")
-    out = fitting.fit_run(run)
+    out = fitting.fit_run(run, plot=fit_plot.plot_fit)
     data = strict_json(run / "fit.json")
     assert data == out
-    assert (run / "fit.png").stat().st_size > 20_000
+    assert (run / "fit.png").stat().st_size > 20_000 and out["figure"] == "fit.png"
     assert out["models"] == ["free"] and out["velocity_choice"] == "group"
     assert out["scattering_detected"] is True
     for g in out["groups"]:
@@ -232,7 +233,7 @@ def test_fit_run_perfect_lattice_says_no_scattering(tmp_path, capsys):
     assert out["scattering_detected"] is False and g["scattering_detected"] is False
     assert g["mean_free_path"] is None
     assert any("no scattering" in w for w in out["warnings"])
-    table = fitting.format_table(out)
+    table = fit_plot.format_table(out)
     assert "NO SCATTERING DETECTED" in table
 
 
@@ -262,6 +263,21 @@ def test_fit_run_config_and_overrides(tmp_path):
     assert any("implausible" in w for w in out["warnings"])
 
 
+def test_fit_run_draws_only_when_asked_and_survives_a_failing_figure(tmp_path):
+    run = make_run(tmp_path / "plot", distances=(7e-3,), n_per=1, fit_table={"sensitivity": False})
+    out = fitting.fit_run(run)
+    assert "figure" not in out and not (run / "fit.png").exists()
+
+    def broken(path, figure):
+        assert figure.groups[0][0]["name"] == "L = 7 mm" and figure.models == ["free"]
+        raise RuntimeError("no display")
+
+    out = fitting.fit_run(run, plot=broken)
+    assert "figure" not in out and any("fit.png not drawn: RuntimeError" in w for w in out["warnings"])
+    assert out["groups"][0]["mean_free_path"] == pytest.approx(L, rel=1e-3)
+    assert strict_json(run / "fit.json") == out
+
+
 def test_parse_fit_table():
     cfg = parse_fit_table({"model": "both", "velocity": 950, "window": [1e-5, 9e-5],
                                    "smoothing": 4, "fit_absorption": True, "envelope": "quadrature",
@@ -274,7 +290,7 @@ def test_parse_fit_table():
     assert parse_fit_table(dataclasses.asdict(FitConfig()), "s") == FitConfig()
     with pytest.raises(AttributeError):
         cfg.model = "free"                                      # frozen
-    cases = [({"modle": "box"}, "unknown key 'modle'"), ({"model": "rigid"}, "model"),
+    cases = [({"modle": "box"}, "modle: unknown key"), ({"model": "rigid"}, "model"),
              ({"velocity": "fast"}, "velocity"), ({"window": [3e-5, 1e-5]}, "window"),
              ({"window": 1e-5}, "window"), ({"smoothing": "3"}, "smoothing"),
              ({"fit_absorption": 1}, "fit_absorption"), ({"bandpass": [6e5]}, "bandpass")]
@@ -289,7 +305,7 @@ def test_fit_run_user_errors(tmp_path):
     with pytest.raises(UserError, match="no such run folder"):
         fitting.fit_run(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(UserError, match="traces.npz: missing"):
+    with pytest.raises(UserError, match="traces.npz: not found"):
         fitting.fit_run(tmp_path / "empty")
     run = make_run(tmp_path / "r", distances=(7e-3,), n_per=1)
     with pytest.raises(UserError, match="model"):
@@ -305,6 +321,7 @@ def test_cli_fit(tmp_path, monkeypatch, capsys):
     assert cli.main(["fit", str(run), "--window", "2e-5", "9e-5", "--smoothing", "3"]) == 0
     out = capsys.readouterr().out
     assert "L = 7 mm" in out and "0.700" in out and "fit.json" in out
+    assert (run / "fit.png").stat().st_size > 20_000
     assert cli.main(["fit", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("taichigran: error:") and "no such run folder" in err and err.count("\n") == 1

@@ -29,7 +29,7 @@ def plane_integral(t, l, v, b=0.0):
 def test_energy_conserved_over_the_plane(t):
     total = plane_integral(t, L, V) + rte.coherent_fraction(t, L, V)
     assert abs(total - 1.0) < 1e-4
-    # the diffuse part alone carries 1 - exp(-vt/l) (PHYSICS.md)
+    # the diffuse part alone carries 1 - exp(-vt/l) (docs/model.md, 'Eq. 2 conserves energy')
     assert plane_integral(t, L, V) == pytest.approx(1 - math.exp(-V * t / L), rel=1e-8, abs=1e-12)
 
 

@@ -1,13 +1,13 @@
 """First arrivals and the wave speed they measure. NumPy/SciPy only.
 
-The lattice is dispersive at the paper's 400 kHz (PHYSICS.md): a broadband pulse spreads, and its
-envelope peak drifts. So the arrival is picked on the trace band-passed around the source frequency
-(a zero-phase Gaussian filter, standard deviation BANDWIDTH x f): the first peak of the vector
-envelope sqrt(|H vx|^2 + |H vy|^2) (H: analytic signal) that reaches half the envelope's maximum.
-That peak travels at the group velocity at the source frequency, which Eq. 10 gives only in the
-long-wavelength limit. The speed is d / (t_arrival - delay): the band-passed Ricker force is
-symmetric about t = delay. P is measured on receivers within 22.5 degrees of the force axis, S
-within 22.5 degrees of its normal; with rigid walls only the part of a trace before the first
+The lattice is dispersive at the paper's 400 kHz (docs/model.md, "Dispersion at 400 kHz"): a broadband
+pulse spreads, and its envelope peak drifts. So the arrival is picked on the trace band-passed around
+the source frequency (a zero-phase Gaussian filter, standard deviation BANDWIDTH x f): the first peak
+of the vector envelope sqrt(|H vx|^2 + |H vy|^2) (H: analytic signal; `hilbert_envelope`) that reaches
+half the envelope's maximum. That peak travels at the group velocity at the source frequency, which
+Eq. 10 gives only in the long-wavelength limit. The speed is d / (t_arrival - delay): the band-passed
+Ricker force is symmetric about t = delay. P is measured on receivers within 22.5 degrees of the force
+axis, S within 22.5 degrees of its normal; with rigid walls only the part of a trace before the first
 reflection can arrive is searched.
 """
 from __future__ import annotations
@@ -30,8 +30,8 @@ def band_pass(t: np.ndarray, velocity: np.ndarray, frequency: float, bandwidth: 
     return np.fft.irfft(spec, nfft, axis=-2)[..., :nt, :]
 
 
-def envelope(velocity: np.ndarray) -> np.ndarray:
-    """Vector envelope [..., nt] of velocity traces [..., nt, 2] (m/s)."""
+def hilbert_envelope(velocity: np.ndarray) -> np.ndarray:
+    """Vector envelope sqrt(|H vx|^2 + |H vy|^2) [..., nt] (m/s) of velocity traces [..., nt, 2] (m/s)."""
     a = hilbert(velocity, axis=-2)
     return np.sqrt(np.sum(np.abs(a) ** 2, axis=-1))
 
@@ -44,7 +44,7 @@ def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_min: float = 0
     scattering packing the coherent wave has died out and the diffuse peak comes later)."""
     if t_max is not None and t_max > t[-1]:
         return None                        # the record ends before the window: no honest pick
-    env = envelope(band_pass(t, velocity, frequency))
+    env = hilbert_envelope(band_pass(t, velocity, frequency))
     first = int(np.searchsorted(t, t_min))
     last = len(t) if t_max is None else min(int(np.searchsorted(t, t_max)), len(t))
     if last - first < 3:

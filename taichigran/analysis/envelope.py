@@ -11,7 +11,7 @@ time window and smoothed. Here:
 - `bandpass`: a zero-phase Butterworth band-pass (scipy.signal.sosfiltfilt) around the source
   frequency, applied to the velocity before either energy.
 - `smooth`: a centred moving average over a number of source periods (the same boxcar that
-  `taichigran.rte.fit` applies to data and model alike).
+  `taichigran.analysis.inversion.fit` applies to data and model alike).
 - `normalise`: divide by the mean energy in a time window (t0, t1) s, as the paper does.
 - `group_average`: mean over the receivers of a ring or group.
 

@@ -1,9 +1,11 @@
-"""The scene's ``[fit]`` table: the options of the radiative-transfer fit, validated (SI units)."""
+"""The scene's ``[fit]`` table: the options of the radiative-transfer fit, validated (SI units), and
+the velocity option resolved against the speeds of a run."""
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+from taichigran.config.validate import Table
 from taichigran.errors import UserError
 
 MODELS = ("auto", "free", "box", "both")
@@ -59,55 +61,81 @@ def parse_fit_table(table: dict, where: str) -> FitConfig:
 
     Keys (all optional; None means the default): model, velocity, window, smoothing, fit_absorption,
     envelope, bandpass, sensitivity (see FitConfig). Unknown keys and wrong types raise UserError
-    with one line naming `where` (the scene file), the key and what is allowed.
+    with one line naming `where` (the scene file), the key and what is allowed (config.validate).
     """
     if table is None:
         return FitConfig()
-    if not isinstance(table, dict):
-        raise UserError(f"{where}: [fit] must be a table, got {type(table).__name__}")
-    unknown = sorted(set(table) - set(_KEYS))
-    if unknown:
-        raise UserError(f"{where}: [fit] unknown key {unknown[0]!r}; allowed keys: {', '.join(_KEYS)}")
-    out = {}
+    return _parse(table, where, "fit", FitConfig())
 
-    def bad(key, value):
-        return UserError(f"{where}: [fit] {key} = {value!r} is not allowed; want {_KEYS[key]}")
 
-    for key, value in table.items():
-        if value is None:
-            continue
-        if key == "model":
-            if value not in MODELS:
-                raise bad(key, value)
-        elif key == "velocity":
-            if is_number(value):
-                if not value > 0:
-                    raise bad(key, value)
-                value = float(value)
-            elif value not in VELOCITIES:
-                raise bad(key, value)
-        elif key == "window":
-            if (not isinstance(value, (list, tuple)) or len(value) != 2 or not all(map(is_number, value))
-                    or not 0 <= value[0] < value[1]):
-                raise bad(key, value)
-            value = (float(value[0]), float(value[1]))
-        elif key == "smoothing":
-            if not is_number(value) or value < 0:
-                raise bad(key, value)
-            value = float(value)
-        elif key in ("fit_absorption", "sensitivity"):
-            if not isinstance(value, bool):
-                raise bad(key, value)
-        elif key == "envelope":
-            if value not in ENVELOPES:
-                raise bad(key, value)
-        elif key == "bandpass":
-            if isinstance(value, bool):
-                pass
-            elif (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(is_number, value))
-                  and 0 < value[0] < value[1]):
-                value = (float(value[0]), float(value[1]))
-            else:
-                raise bad(key, value)
-        out[key] = value
-    return FitConfig(**out)
+def override(config: FitConfig | None, **values) -> FitConfig:
+    """`config` (None: the defaults) with the options given (None: keep), checked like the [fit] table;
+    a velocity may be a number written as a string (the command line's --velocity)."""
+    vals = {k: v for k, v in values.items() if v is not None}
+    if isinstance(vals.get("velocity"), str):
+        try:
+            vals["velocity"] = float(vals["velocity"])
+        except ValueError:
+            pass
+    return _parse(vals, "fit options", "", config if config is not None else FitConfig())
+
+
+def _parse(raw, where: str, table: str, base: FitConfig) -> FitConfig:
+    """The options in `raw` over `base`, each checked by the one TOML validator."""
+    if isinstance(raw, dict):       # summary.json stores the options left unset as null
+        raw = {k: v for k, v in raw.items() if v is not None}
+    tab = Table(raw, where, table, tuple(_KEYS))
+    return FitConfig(
+        model=tab.choice("model", base.model, MODELS),
+        velocity=_option(tab, "velocity", base.velocity),
+        window=_option(tab, "window", base.window),
+        smoothing=tab.number("smoothing", base.smoothing, nonnegative=True),
+        fit_absorption=tab.boolean("fit_absorption", base.fit_absorption),
+        envelope=tab.choice("envelope", base.envelope, ENVELOPES),
+        bandpass=_option(tab, "bandpass", base.bandpass),
+        sensitivity=tab.boolean("sensitivity", base.sensitivity),
+    )
+
+
+def _option(tab: Table, key: str, default):
+    """velocity (a choice or m/s), window ([t0, t1] s) or bandpass (bool or [low, high] Hz)."""
+    if key not in tab.raw:
+        return default
+    value = tab.raw[key]
+    pair = isinstance(value, (list, tuple)) and len(value) == 2 and all(map(is_number, value))
+    if key == "velocity" and is_number(value) and value > 0:
+        return float(value)
+    if key == "velocity" and isinstance(value, str) and value in VELOCITIES:
+        return value
+    if key == "window" and pair and 0 <= value[0] < value[1]:
+        return (float(value[0]), float(value[1]))
+    if key == "bandpass" and isinstance(value, bool):
+        return value
+    if key == "bandpass" and pair and 0 < value[0] < value[1]:
+        return (float(value[0]), float(value[1]))
+    tab.fail(key, f"must be {_KEYS[key]}, got {value!r}")
+
+
+def choose_velocity(choice, available: dict, where: str):
+    """The velocity option resolved against the speeds a run offers (`available`: {name: m/s} from its
+    summary.json): (velocity m/s, or (low, high) m/s for "fit", where it came from, warnings)."""
+    warn = []
+    if is_number(choice):
+        return float(choice), "user", warn
+    if choice == "auto":
+        for name in ("group", "measured", "eq10"):
+            if name in available:
+                if name != "group":
+                    warn.append(f"no lattice group velocity in summary.json; using {name} velocity")
+                return available[name], name, warn
+        raise UserError(f"{where}: no velocity in summary.json (theory.vp_eq10, "
+                        "theory.vp_group_source_frequency, measured.vp); give --velocity M/S")
+    if choice == "fit":
+        ref = available.get("eq10") or available.get("group") or available.get("measured")
+        if ref is None:
+            raise UserError(f"{where}: velocity 'fit' needs a reference speed in summary.json; give --velocity M/S")
+        return (FIT_VELOCITY_RANGE[0] * ref, FIT_VELOCITY_RANGE[1] * ref), "fit", warn
+    if choice not in available:
+        raise UserError(f"{where}: velocity {choice!r} is not available in summary.json "
+                        f"(available: {', '.join(available) or 'none'})")
+    return available[choice], choice, warn

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from pathlib import Path
 
@@ -12,7 +13,10 @@ from taichigran.io.atomic import save_npz
 
 FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
               "receiver_ids", "box")
-TRACE_KEYS = ("t", "velocity", "receiver_grain_xy", "source_xy")
+# traces.npz: t [nt] s, velocity [n, nt, 2] m/s of the n receiver grains, receiver_grain_xy [n, 2] m (each
+# realisation in its own frame), receiver_group [n] (index into the scene's receivers), receiver_distance
+# [n] m from the source, source_xy [2] m; also receiver_xy, receiver_ids, realisation, source_id, frequency
+TRACE_KEYS = ("t", "velocity", "receiver_grain_xy", "receiver_group", "receiver_distance", "source_xy")
 ENERGY_KEYS = ("t", "kinetic", "potential", "source_work", "absorbed")
 ARRAY_FILES = {"traces.npz": TRACE_KEYS, "energy.npz": ENERGY_KEYS, "frames.npz": FRAME_KEYS}
 
@@ -61,10 +65,55 @@ def load_frames(run_dir) -> dict:
     return f
 
 
+def load_traces(run_dir) -> dict:
+    """traces.npz of ``run_dir`` (TRACE_KEYS at least), checked: t [nt] s and velocity [n, nt, 2] m/s
+    of at least one receiver."""
+    path = Path(run_dir) / "traces.npz"
+    tr = load_npz(path, TRACE_KEYS)
+    t, vel = tr["t"], tr["velocity"]
+    if t.ndim != 1 or vel.ndim != 3 or vel.shape[1:] != (t.size, 2):
+        raise UserError(f"{path}: velocity must be [n_receivers, nt, 2] with t [nt] (got "
+                        f"{vel.shape} and {t.shape})")
+    if vel.shape[0] == 0:
+        raise UserError(f"{path}: the run has no receivers")
+    return tr
+
+
+def load_summary(run_dir) -> dict:
+    """summary.json of ``run_dir`` as written by ``taichigran.pipeline.run_scene``."""
+    return _load_json(Path(run_dir) / "summary.json")
+
+
 def load_fit(run_dir) -> dict:
     """fit.json of ``run_dir`` as written by ``taichigran.analysis.fit_run.fit_run``."""
-    path = Path(run_dir) / "fit.json"
+    return _load_json(Path(run_dir) / "fit.json")
+
+
+def _load_json(path: Path) -> dict:
+    """A JSON object from a run folder; UserError naming the file if it is missing or not one."""
+    if not path.parent.is_dir():
+        raise UserError(f"{path.parent}: no such run folder")
+    if not path.is_file():
+        raise UserError(f"{path}: not found (is {path.parent} a finished run folder?)")
     try:
-        return json.loads(path.read_text())
+        obj = json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise UserError(f"{path}: not a readable fit.json ({err})") from None
+        raise UserError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(obj, dict):
+        raise UserError(f"{path}: must hold a JSON object")
+    return obj
+
+
+def json_safe(obj):
+    """obj made strict JSON: NaN and inf become None, tuples lists, numpy arrays and scalars builtins."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

@@ -20,6 +20,7 @@ from taichigran.config import scene as scene_mod
 from taichigran.errors import UserError
 from taichigran.io.runfolder import ENERGY_KEYS, TRACE_KEYS, load_npz
 from taichigran.pipeline.run_scene import run_scene
+from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.movie import render_run
 
 # ObsPy names of the two velocity components of a receiver's grain (x, y of the scene)
@@ -83,7 +84,7 @@ class Run:
     def fit(self, **options) -> dict:
         """The `fit` verb on this run: fit.json and fit.png; returns fit.json as a dict. Options as
         analysis.fit_run.fit_run: model, velocity, window, smoothing, fit_absorption."""
-        return fit_run(self.folder, **options)
+        return fit_run(self.folder, plot=plot_fit, **options)
 
     def render(self, **options) -> list[Path]:
         """The `render` verb on this run: snapshots and a movie; returns the paths written. Options as

@@ -38,6 +38,7 @@ from taichigran.progress import Progress
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
 from taichigran.version import __version__
+from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.live import LiveView
 from taichigran.viz.movie import render_run
 
@@ -74,7 +75,7 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     save_json(out / "summary.json", summary)
     if fit and scene.fit is not None:
         t0 = time.perf_counter()
-        fit_run(out, config=scene.fit)
+        fit_run(out, config=scene.fit, plot=plot_fit)
         wall["fit"] = time.perf_counter() - t0
     if render:
         t0 = time.perf_counter()

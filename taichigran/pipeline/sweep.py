@@ -37,6 +37,7 @@ from taichigran.geometry import disorder
 from taichigran.geometry.build import build_packing
 from taichigran.io.atomic import save_json, save_text
 from taichigran.pipeline.run_scene import run_scene
+from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.sweep_chart import sweep_chart
 
 TABLE_UNITS = ("SI: m, Hz, m/s; mean_free_path l, l_low, l_high (interval) in m; velocity: the fit's "
@@ -100,7 +101,7 @@ def _point(task: dict) -> dict:
         run_scene(scene, out, render=False, fit=False, progress=False, threads=task.get("threads"))
         status = "ran"
     if task["fit"] and not (out / "fit.json").is_file():
-        fit_run(out)
+        fit_run(out, plot=plot_fit)
         status = "ran" if status == "ran" else "fitted"
     return {"label": task["label"], "status": status, "wall_time": time.perf_counter() - t0}
 
