@@ -10,7 +10,6 @@ from the shell write the same run folder with the same numbers. Units are SI (m,
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -18,7 +17,7 @@ from pathlib import Path
 from taichigran.analysis.fit_run import fit_run
 from taichigran.config import scene as scene_mod
 from taichigran.errors import UserError
-from taichigran.io.runfolder import ENERGY_KEYS, TRACE_KEYS, load_npz
+from taichigran.io.runfolder import ENERGY_KEYS, load_npz, load_summary, load_traces
 from taichigran.pipeline.run_scene import run_scene
 from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.movie import render_run
@@ -67,15 +66,11 @@ class Run:
     @classmethod
     def open(cls, folder) -> Run:
         """The Run of a run folder written before (by the `scene` verb, `run` or a sweep point)."""
-        path = Path(folder) / "summary.json"
-        try:
-            return cls(folder=Path(folder), summary=json.loads(path.read_text()))
-        except (OSError, ValueError) as err:
-            raise UserError(f"{path}: not a readable summary.json ({err})") from None
+        return cls(folder=Path(folder), summary=load_summary(folder))
 
     @cached_property
     def traces(self) -> dict:
-        return load_npz(self.folder / "traces.npz", TRACE_KEYS)
+        return load_traces(self.folder)
 
     @cached_property
     def energy(self) -> dict:

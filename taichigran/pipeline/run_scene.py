@@ -32,7 +32,7 @@ from taichigran.geometry.build import build_packing
 from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
-from taichigran.io.runfolder import write_arrays
+from taichigran.io.runfolder import json_safe, write_arrays
 from taichigran.physics import lattice as theory
 from taichigran.progress import Progress
 from taichigran.simulation import model as model_mod
@@ -252,14 +252,14 @@ def lattice_theory(scene, m0: float, dt: float) -> dict:
         gp = theory.group_velocity(f, theta, kn, m0, d, "P")
         gs = theory.group_velocity(f, theta + math.pi / 2, kn, m0, d, "S")
         gp_dt = theory.group_velocity(f, theta, kn, m0, d, "P", dt=dt)
-    return {
+    return json_safe({                     # NaN (no dispersion relation) as null
         "vp_eq10": vp, "vs_eq10": vs,
-        "vp_group_source_frequency": _finite(gp["group"]), "vs_group_source_frequency": _finite(gs["group"]),
-        "vp_group_source_frequency_with_dt": _finite(gp_dt["group"]),
-        "vp_phase_source_frequency": _finite(gp["phase"]), "vs_phase_source_frequency": _finite(gs["phase"]),
+        "vp_group_source_frequency": gp["group"], "vs_group_source_frequency": gs["group"],
+        "vp_group_source_frequency_with_dt": gp_dt["group"],
+        "vp_phase_source_frequency": gp["phase"], "vs_phase_source_frequency": gs["phase"],
         "direction_deg": math.degrees(theta),
         "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi),
-    }
+    })
 
 
 def measure_speeds(scene, packing, model, result, theory_speeds: dict, dt_crit: float) -> dict:
@@ -304,10 +304,6 @@ def _versions() -> dict:
 
     return {"taichigran": __version__, "taichi": ".".join(map(str, ti.__version__)),
             "numpy": np.__version__, "python": platform.python_version()}
-
-
-def _finite(x):
-    return None if x is None or not math.isfinite(x) else float(x)
 
 
 def _layer_grains_added(model) -> int:
