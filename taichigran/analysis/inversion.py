@@ -1,8 +1,8 @@
 """The mean-free-path inversion: energy envelopes fitted with Eq. 2 (paper Section 3.3).
 
 `fit` follows the method in steps: (1) smooth the data like the model and choose the samples of the
-fit window; (2) build the log misfit with the source terms ln W and the absorption b (1/s) projected
-out (`taichigran.analysis.misfit`: variable projection, as Qopen); (3) search ln l (m): a scan and a
+fit window, (2) build the log misfit with the source terms ln W and the absorption b (1/s) projected
+out (both `taichigran.analysis.misfit`: variable projection, as Qopen); (3) search ln l (m): a scan and a
 bounded search; (4) the interval from the misfit profile; (5) the linear parameters at the optimum;
 (6) classify: no result at a search bound or where no multiple scattering is resolved ("no scattering
 detected"), else flags that qualify the result. A velocity range (m/s) fits v too (`_fit_velocity`).
@@ -16,8 +16,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, stats
 
-from taichigran.analysis.envelope import moving_average, smoothing_samples
-from taichigran.analysis.misfit import Misfit, autocorrelation_time, trace_geometry
+from taichigran.analysis.envelope import smoothing_samples
+from taichigran.analysis.misfit import (
+    Misfit,
+    autocorrelation_time,
+    check_samples,
+    fit_samples,
+    sample_stride,
+    trace_geometry,
+)
 from taichigran.analysis.rte import check_params
 from taichigran.io.runfolder import json_safe
 
@@ -113,21 +120,20 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     the smoothing window (the coherent spike excluded) to the end of the record. Points where the
     smoothed data are not positive are dropped.
 
-    Method (variable projection, as Qopen): residual ln E_data - ln W - ln E_model(l) + b t; ln W (one
-    per fit with common_source, else one per trace) and, with fit_absorption, b (1/s) are solved by
-    linear least squares for each trial l, and the misfit (sum of squared log residuals) is minimised
-    over ln l: a 41-point scan of `bounds` (default 1e-3 of the shortest distance to 100 times the
-    longest of distance and v * window length) and a bounded Brent search around the best point. The
-    interval is where the misfit stays below S_min + chi2_1(confidence) s^2 tau, with s^2 the residual
-    variance and tau the residual's integrated autocorrelation time (correlated samples count once).
-    An optimum within 2 % (in l) of a bound is at_bound: no result (NaN), flagged. Flags: at_bound,
-    no_scattering (upper bound, or l > distance with an interval reaching 10 times the distance: no
-    result either), single_scattering (l > distance), short_window (< 3 mean free times or < 5
-    smoothing windows), interval_open, poorly_constrained (interval wider than a factor 2),
-    multiple_minima, negative_absorption; with a fitted velocity also velocity_fitted,
-    velocity_at_bound (no result), velocity_unconstrained.
+    Method (the module's steps; variable projection, as Qopen): ln W (one per fit with common_source,
+    else one per trace) and, with fit_absorption, b (1/s) are solved linearly for each trial l; the
+    log misfit is minimised over ln l by a 41-point scan of `bounds` (default 1e-3 of the shortest
+    distance to 100 times the longest of distance and v * window length) and a bounded Brent search.
+    The interval is where the misfit stays below S_min + chi2_1(confidence) s^2 tau (s^2 the residual
+    variance, tau its integrated autocorrelation time: correlated samples count once). An optimum
+    within 2 % (in l) of a bound is at_bound: no result (NaN). Flags: at_bound, no_scattering (upper
+    bound, or l > distance with an interval reaching 10 times the distance: no result either),
+    single_scattering (l > distance), short_window (< 3 mean free times or < 5 smoothing windows),
+    interval_open, poorly_constrained (interval wider than a factor 2), multiple_minima,
+    negative_absorption; with a fitted velocity also velocity_fitted, velocity_at_bound (no result),
+    velocity_unconstrained.
     """
-    t, E, dt = _check_samples(t, energy)
+    t, E, dt = check_samples(t, energy)
     if np.ndim(velocity) == 1 or isinstance(velocity, tuple):
         return _fit_velocity(t, E, tuple(float(x) for x in velocity), distance=distance, source=source,
                              receiver=receiver, box=box, window=window, smoothing=smoothing,
@@ -140,7 +146,7 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     geo, direct, kind = trace_geometry(E.shape[0], v, t[-1] + n_smooth * dt, distance, source, receiver,
                                        box, reflectivity)
     n_linear = (1 if common_source else E.shape[0]) + int(bool(fit_absorption))
-    tf, y, warn = _fit_samples(t, E, dt, n_smooth, direct.max() / v, window, n_linear)
+    tf, y, warn = fit_samples(t, E, dt, n_smooth, direct.max() / v, window, n_linear)
     # 2. the problem: log misfit with the linear unknowns projected out
     prob = Misfit(tf, dt, n_smooth, y, geo, v, fit_absorption, common_source)
     # 3. l: scan and bounded search over ln l
@@ -169,55 +175,6 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
         t=tf, data=np.exp(y),
         model_curve=np.exp(m_best + source_terms - (b_fit * tf if fit_absorption else 0.0)),
     )
-
-
-def _check_samples(t, energy):
-    """t [nt] (s) uniform and increasing, energy as [n_traces, nt]; returns (t, energy, dt)."""
-    t = np.asarray(t, float)
-    E = np.asarray(energy, float)
-    if E.ndim == 1:
-        E = E[None, :]
-    if E.ndim != 2:
-        raise ValueError("energy must be [nt] or [n_traces, nt]")
-    if t.ndim != 1 or t.size < 4 or E.shape[1] != t.size:
-        raise ValueError(f"t [nt] and energy [..., nt] must match (got {t.shape} and {E.shape})")
-    dt = float(np.mean(np.diff(t)))
-    if not dt > 0 or np.max(np.abs(np.diff(t) - dt)) > 1e-6 * dt + 1e-15:
-        raise ValueError("t must be uniformly spaced and increasing")
-    return t, E, dt
-
-
-def _fit_samples(t, E, dt, n_smooth, front, window, n_linear):
-    """The samples fitted: (times [n] s, log smoothed energy [n_traces, n], warnings).
-
-    Smoothed by the N-sample moving average, inside the window (default: from the front at `front` s
-    plus half the smoothing window to the end), where every trace is positive; every stride-th sample,
-    4 per smoothing window (smoothed samples are correlated over N samples).
-    """
-    T = n_smooth * dt
-    if window is None:
-        window = (float(front + 0.5 * T + dt), float(t[-1]))
-    t0, t1 = (float(x) for x in window)
-    if not t1 > t0:
-        raise ValueError(f"fit window ({t0:g}, {t1:g}) s is empty")
-    smooth = moving_average(E, n_smooth)
-    sel = (t >= t0) & (t <= t1) & np.all(np.isfinite(smooth), axis=0)
-    pos = np.all(smooth > 0, axis=0)
-    warn = []
-    dropped = int(np.sum(sel & ~pos))
-    sel &= pos
-    if dropped:
-        warn.append(f"{dropped} samples with non-positive smoothed energy left out of the fit")
-    n = int(sel.sum())
-    if n < n_linear + 3:
-        raise ValueError(f"only {n} usable samples in the fit window ({t0:g}, {t1:g}) s")
-    keep = np.flatnonzero(sel)[::_stride(n_smooth)]
-    return t[keep], np.log(smooth[:, keep]), warn
-
-
-def _stride(n_smooth):
-    """Fit every stride-th sample: 4 per smoothing window of n_smooth samples."""
-    return max(1, n_smooth // 4)
 
 
 def _scan(prob, grid) -> _Scan:
@@ -253,7 +210,7 @@ def _profile_interval(prob, scan, confidence, n_traces) -> _Interval:
     l_best = math.exp(scan.x_best)
     r_best, _ = prob.residual(l_best)
     # a boxcar of N samples correlates the residual over at least N samples
-    tau = max(autocorrelation_time(r_best, n_traces), prob.n_smooth / _stride(prob.n_smooth))
+    tau = max(autocorrelation_time(r_best, n_traces), prob.n_smooth / sample_stride(prob.n_smooth))
     s2 = scan.s_min / max(prob.y.size - prob.p - 1, 1)
     delta = stats.chi2.ppf(confidence, 1) * s2 * tau + 1e-12 * max(scan.s_min, 1e-30)
     level = scan.s_min + max(delta, 1e-24)

@@ -1,4 +1,5 @@
-"""The forward problem of the inversion: envelopes modelled as sums of Eq. 2, and their log misfit.
+"""The forward problem of the inversion: the samples fitted, the envelopes modelled as sums of Eq. 2,
+and their log misfit.
 
 A trace (one receiver, or several whose energies were averaged) is modelled as sum_j w_j Ebar(d_j, t):
 Ebar is Eq. 2 (`taichigran.analysis.rte`) averaged over the boxcar that smooths the data (N samples of
@@ -6,7 +7,8 @@ dt s; the front singularity integrated exactly), d_j (m) the distance of each re
 or, in a box, from each of the source's images, w_j the averaging weight times the wall reflectivity to
 the power of the image's reflections (docs/model.md, "Method of images"). `Misfit` compares ln data
 with ln model, the source terms ln W (and an absorption b, 1/s) solved linearly for each trial mean free
-path l (m): variable projection (docs/model.md, "Variable projection").
+path l (m): variable projection (docs/model.md, "Variable projection"). The data are smoothed by the
+same N-sample boxcar and decimated to 4 samples per window (`fit_samples`).
 """
 from __future__ import annotations
 
@@ -14,9 +16,59 @@ import math
 
 import numpy as np
 
+from taichigran.analysis.envelope import moving_average
 from taichigran.analysis.rte import box_images, cumulative_energy, window_energy_gl
 
 _TINY = 1e-300          # floor of the model before its logarithm
+
+
+def check_samples(t, energy):
+    """t [nt] (s) uniform and increasing, energy as [n_traces, nt]; returns (t, energy, dt)."""
+    t = np.asarray(t, float)
+    E = np.asarray(energy, float)
+    if E.ndim == 1:
+        E = E[None, :]
+    if E.ndim != 2:
+        raise ValueError("energy must be [nt] or [n_traces, nt]")
+    if t.ndim != 1 or t.size < 4 or E.shape[1] != t.size:
+        raise ValueError(f"t [nt] and energy [..., nt] must match (got {t.shape} and {E.shape})")
+    dt = float(np.mean(np.diff(t)))
+    if not dt > 0 or np.max(np.abs(np.diff(t) - dt)) > 1e-6 * dt + 1e-15:
+        raise ValueError("t must be uniformly spaced and increasing")
+    return t, E, dt
+
+
+def fit_samples(t, E, dt, n_smooth, front, window, n_linear):
+    """The samples fitted: (times [n] s, log smoothed energy [n_traces, n], warnings).
+
+    Smoothed by the N-sample moving average, inside the window (default: from the front at `front` s
+    plus half the smoothing window to the end), where every trace is positive; every stride-th sample,
+    4 per smoothing window (smoothed samples are correlated over N samples).
+    """
+    T = n_smooth * dt
+    if window is None:
+        window = (float(front + 0.5 * T + dt), float(t[-1]))
+    t0, t1 = (float(x) for x in window)
+    if not t1 > t0:
+        raise ValueError(f"fit window ({t0:g}, {t1:g}) s is empty")
+    smooth = moving_average(E, n_smooth)
+    sel = (t >= t0) & (t <= t1) & np.all(np.isfinite(smooth), axis=0)
+    pos = np.all(smooth > 0, axis=0)
+    warn = []
+    dropped = int(np.sum(sel & ~pos))
+    sel &= pos
+    if dropped:
+        warn.append(f"{dropped} samples with non-positive smoothed energy left out of the fit")
+    n = int(sel.sum())
+    if n < n_linear + 3:
+        raise ValueError(f"only {n} usable samples in the fit window ({t0:g}, {t1:g}) s")
+    keep = np.flatnonzero(sel)[::sample_stride(n_smooth)]
+    return t[keep], np.log(smooth[:, keep]), warn
+
+
+def sample_stride(n_smooth):
+    """Fit every stride-th sample: 4 per smoothing window of n_smooth samples."""
+    return max(1, n_smooth // 4)
 
 
 def trace_geometry(n_traces, velocity, t_max, distance, source, receiver, box, reflectivity):
