@@ -157,6 +157,19 @@ def test_fit_numbers_and_curve_reproduce_fit_json(run, full):
         assert np.sqrt(np.mean(np.log(smooth[keep] / curve) ** 2)) == pytest.approx(f["misfit"], rel=1e-6)
 
 
+@pytest.fixture(scope="module")
+def bare(run, tmp_path_factory):
+    """A run folder with frames.npz only: the page shows the wavefield alone."""
+    path = tmp_path_factory.mktemp("bare")
+    shutil.copy(run / "frames.npz", path / "frames.npz")
+    return path
+
+
+def test_page_of_frames_alone(bare):
+    data = page_data(viewer.build_page(bare, size=SIZE)[0])
+    assert data["traces"] is None and data["fit"] is None and len(data["t"]) == NF
+
+
 def test_write_viewer_and_render_verb(run, tmp_path, capsys):
     out = viewer.write_viewer(run, out=tmp_path / "v.html", size=SIZE)
     assert out.stat().st_size < viewer.DEFAULT_BUDGET and "viewer:" in capsys.readouterr().err
@@ -332,3 +345,10 @@ def test_browser_slider_keys_field_and_receiver_click(browser, run):
     for g in json.loads((run / "fit.json").read_text())["groups"]:   # l and its interval, in mm
         assert all(f"{1e3 * x:#.3g}" in table for x in [g["mean_free_path"], *g["interval"]]), table
     assert browser.errors() == []
+
+
+def test_browser_page_of_frames_alone(browser, bare):
+    browser.open(viewer.write_viewer(bare, size=SIZE, progress=False).resolve().as_uri())
+    assert browser.js("document.getElementById('trace').style.display") == "none"
+    set_control(browser, "slider", 7, "input")
+    assert browser.js("document.body.dataset.frame") == "7" and browser.errors() == []
