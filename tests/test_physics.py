@@ -102,6 +102,34 @@ def test_critical_step_of_lattice_matches_theory():
     assert m.omega_max() == pytest.approx(theory.omega_max(3e9, m.mass[0]), rel=0.01)
 
 
+@pytest.mark.parametrize("ks", [0.5e9, 1e9])
+def test_highest_frequency_with_shear_springs_is_the_models(ks):
+    """With Ks and rotation the lattice's highest frequency is not sqrt(6 Kn / m) (668.6 kHz): at
+    Ks = 1e9 N/m it is the spin of every grain alike at q = 0, sqrt(24 Ks / m) = 772 kHz; at 0.5e9 the
+    M point, 687 kHz. Against the largest eigenvalue of the model's own M^-1/2 K M^-1/2 (box, 770 kHz)."""
+    from taichigran.simulation import model as model_mod
+    scene = make_scene(packing={"width": 20e-3, "height": 20e-3}, boundary={"kind": "free"},
+                       material={"shear_stiffness": ks})
+    m = model_mod.build_model(scene, build_packing(scene.packing, D))
+    assert m.rotation
+    assert m.omega_max() == pytest.approx(theory.omega_max(3e9, m.mass[0], ks), rel=0.003)
+
+
+def test_rotating_dynamical_matrix_is_the_bloch_stiffness():
+    """D(q) with rotation against the model's stiffness (`lattice.stiffness`) of one periodic grain
+    joined to its three images, u_image = u exp(i q.d), scaled by M^-1/2, at random wavevectors."""
+    m, ks, r = theory.disk_mass(D, 2650.0, 1.0), 1e9, D / 2
+    rng = np.random.default_rng(3)
+    d = D * theory.BONDS
+    for q in rng.uniform(-8e3, 8e3, (5, 2)):
+        k = theory.stiffness(1, np.zeros(3, int), np.zeros(3, int), d, 3e9, bloch=np.exp(1j * d @ q),
+                             k_s=ks, radius=np.array([r])).toarray()
+        s = np.diag(1 / np.sqrt([m, m, m * r ** 2 / 2]))
+        want = np.linalg.eigvalsh(s @ k @ s)
+        got = np.linalg.eigvalsh(theory.dynamical_matrix_rotating(d @ q, 3e9, ks, m))
+        assert np.allclose(got, want, rtol=1e-9, atol=1e-9 * want.max())
+
+
 def _receiver1(kind, width, height, shift=(0.0, 0.0), dashpot="matched"):
     sx, sy = 10 * D + shift[0], 8 * 2 * ROW + shift[1]
     sim = simulate(make_scene(packing={"width": width, "height": height},

@@ -9,7 +9,9 @@ along 0, 60 and 120 degrees:
 
     D(q) = (2k/m) sum_j (1 - cos(a q.e_j)) e_j e_j^T        (1/s^2; eigenvalues omega^2)
 
-Branch 0 is the upper, P-like (longitudinal) one, branch 1 the S-like (transverse) one.
+Branch 0 is the upper, P-like (longitudinal) one, branch 1 the S-like (transverse) one. With
+tangential springs Ks the grains rotate too and D(q) is 3 x 3 (`dynamical_matrix_rotating`); it sets the
+highest frequency (`omega_max`).
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.optimize import minimize
 
 BONDS = np.array([[math.cos(a), math.sin(a)] for a in (0.0, math.pi / 3, 2 * math.pi / 3)])
 WAVES = ("P", "S")             # branch 0, branch 1
@@ -58,14 +61,19 @@ def matched_coefficient(k: float, m: float) -> float:
     return math.sqrt(k * m)
 
 
-def omega_max(k: float, m: float) -> float:
-    """Highest angular frequency of the lattice, sqrt(6 k / m) at the M point (rad/s)."""
-    return math.sqrt(6 * k / m)
+def omega_max(k: float, m: float, ks: float = 0.0) -> float:
+    """Highest angular frequency of the lattice (rad/s): sqrt(6 k / m) at the M point with normal
+    springs only; with tangential springs ks (and rotation) the largest over the zone of the rotating
+    lattice's dynamical matrix (`dynamical_matrix_rotating`), e.g. sqrt(24 ks / m) at q = 0 (all
+    grains spinning alike) once ks >= k (772 kHz for Table 1 grains and ks = 1e9 N/m)."""
+    if ks == 0:
+        return math.sqrt(6 * k / m)
+    return math.sqrt(_largest_over_zone(lambda phase: dynamical_matrix_rotating(phase, k, ks, m)))
 
 
-def critical_dt(k: float, m: float) -> float:
+def critical_dt(k: float, m: float, ks: float = 0.0) -> float:
     """Central-difference stability limit of the undamped lattice, 2 / omega_max (s)."""
-    return 2 / omega_max(k, m)
+    return 2 / omega_max(k, m, ks)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -81,6 +89,41 @@ def _dynamical(phase: np.ndarray, k: float, m: float) -> np.ndarray:
 def dynamical_matrix(q: np.ndarray, k: float, m: float, a: float) -> np.ndarray:
     """D(q) [..., 2, 2] (1/s^2) for wavevectors q [..., 2] (1/m)."""
     return _dynamical(a * q @ BONDS.T, k, m)
+
+
+def dynamical_matrix_rotating(phase: np.ndarray, k: float, ks: float, m: float) -> np.ndarray:
+    """The dynamical matrix [..., 3, 3] (1/s^2, Hermitian) of the lattice with tangential springs,
+    dof (ux, uy, R theta / sqrt 2) so that disks (I = m R^2 / 2) weigh m in every dof, from the bond
+    phases phi_j = a q.e_j [..., 3]; t_j is e_j turned by 90 degrees (the slip of `stiffness`):
+        D_uu = (2/m) sum_j (1 - cos phi_j) (k e_j e_j^T + ks t_j t_j^T)
+        D_ur = (2 sqrt 2 i ks / m) sum_j sin phi_j t_j,   D_rr = (4 ks / m) sum_j (1 + cos phi_j)
+    R drops out. At q = 0 the rotation alone: omega^2 = 24 ks / m."""
+    tang = np.stack([-BONDS[:, 1], BONDS[:, 0]], axis=1)
+    c, s = np.cos(phase), np.sin(phase)
+    d = np.zeros(phase.shape[:-1] + (3, 3), complex)
+    d[..., :2, :2] = (np.einsum("...j,ja,jb->...ab", 2 * k / m * (1 - c), BONDS, BONDS)
+                      + np.einsum("...j,ja,jb->...ab", 2 * ks / m * (1 - c), tang, tang))
+    d[..., :2, 2] = np.einsum("...j,ja->...a", 2 * math.sqrt(2) * 1j * ks / m * s, tang)
+    d[..., 2, :2] = np.conj(d[..., :2, 2])
+    d[..., 2, 2] = 4 * ks / m * (1 + c).sum(axis=-1)
+    return d
+
+
+def _largest_over_zone(dyn, steps: int = 360) -> float:
+    """The largest eigenvalue of dyn(phase) over the Brillouin zone (1/s^2). The zone is the torus of
+    the phases (phi_0, phi_60) in [0, 2 pi)^2, phi_120 = phi_60 - phi_0 (e_120 = e_60 - e_0): a grid
+    that holds Gamma, M and K exactly, then Nelder-Mead from its best point."""
+    def phases(p0, p1):
+        return np.stack([p0, p1, p1 - p0], axis=-1)
+
+    grid = np.linspace(0, 2 * math.pi, steps, endpoint=False)
+    p0, p1 = np.meshgrid(grid, grid, indexing="ij")
+    lam = np.linalg.eigvalsh(dyn(phases(p0, p1)))[..., -1]
+    best = np.unravel_index(np.argmax(lam), lam.shape)
+    start = np.array([p0[best], p1[best]])
+    polish = minimize(lambda x: -np.linalg.eigvalsh(dyn(phases(x[0], x[1])))[-1], start,
+                      method="Nelder-Mead", options={"xatol": 1e-9, "fatol": 1e-12 * lam.max()})
+    return max(float(lam.max()), -float(polish.fun))
 
 
 def frequencies(q: np.ndarray, theta: float, k: float, m: float, a: float) -> np.ndarray:
