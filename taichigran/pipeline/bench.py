@@ -31,6 +31,7 @@ from taichigran.io.atomic import save_figure, save_json
 from taichigran.physics import lattice as theory
 from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
 from taichigran.simulation import model as model_mod
+from taichigran.simulation import reference
 from taichigran.simulation.solver import Solver
 
 D = 0.70e-3
@@ -59,62 +60,33 @@ def square_lattice(n, **kw):
 
 
 def taichi_throughput(model, scene, *, precision, threads, arch="cpu", K=8, seconds=1.0) -> float:
-    """Grain-steps/s of the fused step, median of three timed blocks after a warm-up launch."""
-    import taichi as ti
-
-
-    per_launch = max(1e-6, model.n * K / 1.5e8)          # rough guess to size the blocks
-    launches = max(2, int(seconds / 3 / per_launch))
-    steps = K * (3 * launches + 3)
-    serial = threads == 1 and arch == "cpu"              # as run.simulate does on one thread
+    """Grain-steps/s of the fused pass, as `Solver.run` advances it (one single-threaded launch per
+    run on one CPU thread, as `simulate` does; else launches of K steps), median of three timed runs
+    after one that compiles the passes."""
+    per_launch = max(1e-6, model.n * K / 1.5e8)          # rough guess to size the runs
+    steps = K * max(2, int(seconds / 3 / per_launch))
     solver = Solver(model, scene.source, dt=5e-8, steps=steps, precision=precision, arch=arch,
-                    steps_per_launch=K, threads=threads, serial=serial)
-
-    def advance(n):
-        if serial:
-            solver._advance_serial(n, K * launches)
-            return n + K * launches
-        for _ in range(launches):
-            solver._advance(n)
-            n += K
-        return n
-
-    solver._advance(0)
-    if serial:
-        solver._advance_serial(K, K)
-    ti.sync()
-    rates, n = [], 2 * K
-    for _ in range(3):
-        t0 = time.perf_counter()
-        n = advance(n)
-        ti.sync()
-        rates.append(model.n * K * launches / (time.perf_counter() - t0))
+                    steps_per_launch=K, threads=threads, serial=threads == 1 and arch == "cpu")
+    solver.run(energy_every=steps)
+    rates = [model.n * steps / solver.run(energy_every=steps).wall["time_loop"] for _ in range(3)]
     return float(np.median(rates))
 
 
 def numpy_throughput(model, precision, seconds=1.0) -> float:
-    """The same step (gather over the neighbour table, leapfrog) in vectorised NumPy."""
+    """Grain-steps/s of the NumPy reference stepper, its forces gathered over the neighbour table
+    as the kernels gather them (`reference.Gather`)."""
     dtype = np.float32 if precision == "f32" else np.float64
-    nb = model.neighbour_or_self()
-    nrm = model.normal.astype(dtype)
-    k, h = dtype(model.k_n), (5e-8 / model.mass).astype(dtype)[:, None]
-    u = np.zeros((model.n, 2), dtype)
-    v = np.zeros((model.n, 2), dtype)
-    u[model.n // 2] = 1e-10
+    stiffness = reference.Gather(model, dtype)
+    u0 = np.zeros((model.n, 2), dtype)
+    u0[model.n // 2] = 1e-10
 
-    def step():
-        du = u[nb] - u[:, None, :]                       # [N, S, 2]
-        s = np.einsum("nsk,nsk->ns", nrm, du)
-        f = k * np.einsum("ns,nsk->nk", s, nrm)
-        v[:] += h * f
-        u[:] += dtype(5e-8) * v
+    def rate(steps):
+        t0 = time.perf_counter()
+        reference.integrate(stiffness, model.mass, model.damping, model.wall_k, 5e-8, steps, u0)
+        return steps / (time.perf_counter() - t0)
 
-    step()
-    t0, steps = time.perf_counter(), 0
-    while time.perf_counter() - t0 < seconds:
-        step()
-        steps += 1
-    return model.n * steps / (time.perf_counter() - t0)
+    steps = max(1, int(seconds * rate(2)))               # the warm-up sizes the timed run
+    return model.n * rate(steps)
 
 
 def bandwidth() -> dict:

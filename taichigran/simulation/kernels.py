@@ -1,0 +1,268 @@
+"""The time step as Taichi kernels: every field a kernel touches is an argument (the Model's arrays as
+`ModelFields`, the `State`, the `Record`), and what is known before the run is compiled in (`Scheme`).
+
+One fused pass per step does, for every grain i at once (docs/model.md, 'Time integration',
+'Semi-implicit damping', 'Energy, exactly'):
+    F_i   = sum_s Kn s_is n_is [+ Ks slip_is t_is] - k_w u_i [+ F_src(t_n) at the source grain]
+            s_is = n_is . (u_j - u_i) (bonded), or min(s_is, overlap_is) (contact law: a contact
+            stretched past its rest overlap carries no force); slip = t.(u_j - u_i) - R_i th_i - R_j th_j
+    v_{n+1/2} = ((1 - a_i) v_{n-1/2} + dt/m_i F_i) / (1 + a_i),   a_i = c_i dt / 2 m_i
+    u_{n+1}   = u_n + dt v_{n+1/2}        (and w, theta likewise with the torque, when Ks > 0)
+    source_work += dt v_mid . F_src,  absorbed += dt c_i v_mid^2,  trace[r, n] = v_mid
+with v_mid = (v_{n-1/2} + v_{n+1/2}) / 2. Forces are gathered per grain (each contact listed from both
+sides), so the pass needs no atomics but for the tallies. Fusing force, update, dashpots, source and
+receivers into one pass was chosen after measuring (docs/benchmarks.md, 'Memory bandwidth').
+
+Passes: `fused_steps` (`count` steps per launch, parallel over grains), `serial_steps` (any number of
+steps in one single-threaded launch: small models, docs/benchmarks.md, 'Kernel launch cost'),
+`energy` (the staggered K and P after a step), `forces` (the contact forces alone, for tests).
+`taichigran.simulation.reference` is the same scheme in NumPy; the tests hold them equal to round-off.
+"""
+# no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from taichigran.simulation.state import (
+    ABSORBED,
+    MAX_DISPLACEMENT,
+    OPEN_CONTACT_STEPS,
+    SOURCE_WORK,
+)
+
+LATTICE_NORMALS = tuple((math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)) for s in range(6))
+
+
+@dataclass(frozen=True, eq=False)
+class Scheme:
+    """What the kernels compile in: sizes, which physics a model has (each a branch compiled away
+    when absent), the constants of the step and of the Ricker source (SI units)."""
+    real: object                   # ti.f32 or ti.f64
+    n: int                         # grains
+    slots: int                     # contact slots per grain
+    rotation: bool                 # tangential springs, theta and omega
+    damped: bool                   # boundary dashpots or a damping layer
+    walls: bool                    # rigid-wall springs
+    contact_law: bool              # compression-only contacts (min(s, overlap))
+    lattice: bool                  # slot s = direction s x 60 degrees: normals compiled in
+    uniform_mass: bool             # dt / m compiled in
+    multi_source: bool             # realisations side by side, one source grain each
+    k_n: float                     # N/m
+    k_s: float                     # N/m
+    dt: float                      # s
+    h_m0: float                    # dt / m of grain 0 (s/kg)
+    source_id: int
+    frequency: float               # Hz
+    delay: float                   # s
+    amp_x: float                   # N, source amplitude times direction
+    amp_y: float
+
+    @classmethod
+    def of(cls, model, source, *, dt: float, precision: str) -> "Scheme":
+        amp = np.asarray(source.direction) * source.amplitude
+        return cls(real=ti.f32 if precision == "f32" else ti.f64, n=model.n,
+                   slots=model.neighbour.shape[1],
+                   rotation=model.rotation, damped=model.damped, walls=model.walls,
+                   contact_law=model.contact_law == "contact",
+                   lattice=model.lattice and model.neighbour.shape[1] == 6,
+                   uniform_mass=bool(np.all(model.mass == model.mass[0])),
+                   multi_source=len(model.source_ids) > 1, k_n=model.k_n, k_s=model.k_s, dt=dt,
+                   h_m0=float(dt / model.mass[0]), source_id=int(model.source_id),
+                   frequency=float(source.frequency), delay=float(source.delay),
+                   amp_x=float(amp[0]), amp_y=float(amp[1]))
+
+
+class ModelFields:
+    """The Model's arrays as fields in the run's precision, with the per-grain factors of the step:
+    neighbour [N, S] i32 (empty slots point to the grain itself, normal 0 there), normal [N, S] vec2
+    (unless compiled in), mass [N] kg, h_m = dt/m [N] s/kg (unless uniform), overlap [N, S] m (contact
+    law), radius [N] m, h_i = dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls),
+    damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
+    receiver_slot [N] (row of the trace, -1: none). Receivers sharing a grain share its trace:
+    `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
+
+    def __init__(self, model, scheme: Scheme, precision: str):
+        real, dt, n = scheme.real, scheme.dt, model.n
+        self.receiver_grains, self.receiver_index = np.unique(model.receiver_ids, return_inverse=True)
+        self.neighbour = _upload(model.neighbour_or_self(), ti.i32)
+        if not scheme.lattice:
+            self.normal = _upload(model.normal, real, precision, vector=True)
+        self.mass = _upload(model.mass, real, precision)
+        if not scheme.uniform_mass:
+            self.h_m = _upload(dt / model.mass, real, precision)
+        if scheme.contact_law:
+            self.overlap = _upload(model.overlap, real, precision)
+        if scheme.rotation:
+            self.radius = _upload(model.radius, real, precision)
+            self.h_i = _upload(dt / model.inertia, real, precision)
+            self.inertia = _upload(model.inertia, real, precision)
+        if scheme.walls:
+            self.wall_k = _upload(model.wall_k, real, precision, vector=True)
+        if scheme.damped:
+            self.damping = _upload(model.damping, real, precision, vector=True)
+            self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, precision, vector=True)
+        if scheme.multi_source:
+            flag = np.zeros(n, np.int32)
+            flag[model.source_ids] = 1
+            self.source_flag = _upload(flag, ti.i32)
+        slot = np.full(n, -1, np.int32)
+        slot[self.receiver_grains] = np.arange(len(self.receiver_grains), dtype=np.int32)
+        self.receiver_slot = _upload(slot, ti.i32)
+
+
+def _upload(array: np.ndarray, dtype, precision: str = "", *, vector: bool = False):
+    """A field holding `array` (the last axis of length 2 as vectors when `vector`)."""
+    if precision:
+        array = array.astype(np.float32 if precision == "f32" else np.float64)
+    if vector:
+        f = ti.Vector.field(2, dtype, shape=array.shape[:-1])
+    else:
+        f = ti.field(dtype, shape=array.shape)
+    f.from_numpy(array)
+    return f
+
+
+# ---------------------------------------------------------------------------------------------
+# Per grain
+
+
+@ti.func
+def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+                  b: ti.i32, i: ti.i32, count_open: ti.template()):
+    """Contact and wall force on grain i (N) and torque (N m), from state buffer b."""
+    ui = state.u[b, i]
+    f = ti.Vector([0.0, 0.0], dt=sc.real)
+    tau = ti.cast(0.0, sc.real)
+    for s in ti.static(range(sc.slots)):       # empty slots point to i itself, n0 = 0
+        j = model.neighbour[i, s]
+        n0 = ti.Vector([0.0, 0.0], dt=sc.real)
+        if ti.static(sc.lattice):
+            n0 = ti.Vector(LATTICE_NORMALS[s], dt=sc.real)
+        else:
+            n0 = model.normal[i, s]
+        du = state.u[b, j] - ui
+        stretch = n0.dot(du)
+        if ti.static(sc.contact_law):
+            if stretch > model.overlap[i, s]:
+                stretch = model.overlap[i, s]
+                if ti.static(count_open):
+                    ti.atomic_add(record.tally[OPEN_CONTACT_STEPS], 1.0)
+        f += sc.k_n * stretch * n0
+        if ti.static(sc.rotation):
+            if j != i:                         # an empty slot has no tangential spring
+                t0 = ti.Vector([-n0[1], n0[0]])
+                slip = t0.dot(du) - model.radius[i] * state.theta[b, i] - model.radius[j] * state.theta[b, j]
+                f += sc.k_s * slip * t0
+                tau += model.radius[i] * sc.k_s * slip
+    if ti.static(sc.walls):
+        f -= model.wall_k[i] * ui
+    return f, tau
+
+
+@ti.func
+def is_source(sc: ti.template(), model: ti.template(), i: ti.i32):
+    hit = i == sc.source_id
+    if ti.static(sc.multi_source):
+        hit = model.source_flag[i] > 0
+    return hit
+
+
+@ti.func
+def ricker_force(sc: ti.template(), n: ti.i32):
+    """F_src(t_n) (N): a Ricker wavelet of the source frequency, delayed."""
+    x = math.pi * sc.frequency * (n * sc.dt - sc.delay)
+    r = (1.0 - 2.0 * x * x) * ti.exp(-x * x)
+    return ti.Vector([sc.amp_x * r, sc.amp_y * r], dt=sc.real)
+
+
+@ti.func
+def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+               n: ti.i32, i: ti.i32):
+    """Step n of grain i: force, leapfrog with the mid-step dashpot, tallies, receiver trace."""
+    b = n % 2
+    f, tau = contact_force(sc, model, state, record, b, i, True)
+    fs = ti.Vector([0.0, 0.0], dt=sc.real)
+    if is_source(sc, model, i):
+        fs = ricker_force(sc, n)
+        f += fs
+    v_old = state.v[i]
+    hm = ti.cast(sc.h_m0, sc.real)
+    if ti.static(not sc.uniform_mass):
+        hm = model.h_m[i]
+    v_new = v_old + hm * f
+    if ti.static(sc.damped):
+        ai = model.a[i]
+        v_new = ((1.0 - ai) * v_old + hm * f) / (1.0 + ai)
+    v_mid = 0.5 * (v_old + v_new)
+    if ti.static(sc.damped):
+        ci = model.damping[i]
+        if ci[0] + ci[1] > 0:
+            record.tally[ABSORBED] += ti.cast(sc.dt * (ci * v_mid * v_mid).sum(), ti.f64)
+    if is_source(sc, model, i):
+        record.tally[SOURCE_WORK] += ti.cast(sc.dt * v_mid.dot(fs), ti.f64)
+    state.v[i] = v_new
+    state.u[1 - b, i] = state.u[b, i] + sc.dt * v_new
+    if ti.static(sc.rotation):
+        w_new = state.omega[i] + model.h_i[i] * tau
+        state.omega[i] = w_new
+        state.theta[1 - b, i] = state.theta[b, i] + sc.dt * w_new
+    r_slot = model.receiver_slot[i]
+    if r_slot >= 0:
+        record.trace[r_slot, n] = v_mid
+
+
+# ---------------------------------------------------------------------------------------------
+# Passes
+
+
+@ti.kernel
+def fused_steps(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+                n0: ti.i32, count: ti.template()):
+    """Steps n0 ... n0 + count - 1, one parallel loop over the grains each."""
+    for k in ti.static(range(count)):
+        for i in range(sc.n):
+            step_grain(sc, model, state, record, n0 + k, i)
+
+
+@ti.kernel
+def serial_steps(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+                 n0: ti.i32, count: ti.i32):
+    """`count` steps in one launch on one thread: small models, where launching a parallel task per
+    step would cost more than the step itself (docs/benchmarks.md, 'Kernel launch cost')."""
+    ti.loop_config(serialize=True)
+    for k in range(count):
+        for i in range(sc.n):
+            step_grain(sc, model, state, record, n0 + k, i)
+
+
+@ti.kernel
+def energy(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+           n_done: ti.i32):
+    """K_{n-1/2} and P_{n-1/2} = -1/2 u_{n-1} . F(u_n) after n_done steps (J), and max |u| (m)."""
+    record.kinetic[None] = 0.0
+    record.potential[None] = 0.0
+    b = n_done % 2
+    for i in range(sc.n):
+        f, tau = contact_force(sc, model, state, record, b, i, False)
+        vi = state.v[i]
+        record.kinetic[None] += ti.cast(0.5 * model.mass[i] * vi.dot(vi), ti.f64)
+        record.potential[None] += ti.cast(-0.5 * (state.u[b, i] - sc.dt * vi).dot(f), ti.f64)
+        if ti.static(sc.rotation):
+            kin_rot = 0.5 * model.inertia[i] * state.omega[i] * state.omega[i]
+            record.kinetic[None] += ti.cast(kin_rot, ti.f64)
+            pot_rot = -0.5 * (state.theta[b, i] - sc.dt * state.omega[i]) * tau
+            record.potential[None] += ti.cast(pot_rot, ti.f64)
+        ti.atomic_max(record.tally[MAX_DISPLACEMENT], ti.cast(state.u[b, i].norm(), ti.f64))
+
+
+@ti.kernel
+def forces(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+           b: ti.i32, force: ti.template(), torque: ti.template()):
+    """force [N] vec2 (N) and torque [N] (N m) of state buffer b, sources and dashpots left out."""
+    for i in range(sc.n):
+        f, tau = contact_force(sc, model, state, record, b, i, False)
+        force[i] = f
+        torque[i] = tau

@@ -1,0 +1,65 @@
+"""What a time step changes, as Taichi fields (the Model beside it holds what does not change).
+
+`State`, per grain i of N, in the run's precision:
+    u      [2, N] vec2   m      displacement u_i = x_i - x0_i from the rest position, double-buffered:
+                                step n reads u[n % 2] and writes u[(n + 1) % 2], so that the force and
+                                the update of every grain fuse into one parallel pass without races
+                                (displacements, not positions: f32 keeps waves of 1e-9 m that absolute
+                                positions of 1e-2 m would lose; docs/model.md, 'Displacements, not positions')
+    v      [N] vec2      m/s    velocity at half steps: v_{n-1/2} before step n, v_{n+1/2} after it
+    theta  [2, N]        rad    rotation, double-buffered like u     } only with tangential springs
+    omega  [N]           rad/s  spin at half steps                   } (Ks > 0)
+
+`Record`, what the pass writes down as it goes:
+    trace  [R, steps] vec2  m/s  mid-step velocity (v_{n-1/2} + v_{n+1/2}) / 2 at each receiver grain
+    tally  [4] f64, whatever the precision, read by name (`Record.read`):
+        source_work         J    sum over steps of dt v_mid . F_src
+        absorbed            J    sum over steps of dt c v_mid^2 (boundary dashpots and layer)
+        open_contact_steps  -    contact-steps spent open (contact law only)
+        max_displacement    m    largest |u| seen at the energy samples
+    kinetic, potential  () f64  J    the last energy sample (docs/model.md, 'Discrete energy of the
+                                     leapfrog'); fields of their own, apart from the tallies
+"""
+# no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
+
+import numpy as np
+import taichi as ti
+
+TALLIES = ("source_work", "absorbed", "open_contact_steps", "max_displacement")
+SOURCE_WORK, ABSORBED, OPEN_CONTACT_STEPS, MAX_DISPLACEMENT = range(len(TALLIES))
+
+
+class State:
+    """u, v (and theta, omega when `rotation`) of `n` grains in precision `real` (ti.f32 or ti.f64)."""
+
+    def __init__(self, n: int, real, rotation: bool):
+        self.u = ti.Vector.field(2, real, shape=(2, n))
+        self.v = ti.Vector.field(2, real, shape=n)
+        if rotation:
+            self.theta = ti.field(real, shape=(2, n))
+            self.omega = ti.field(real, shape=n)
+
+    def displacement(self, n_done: int) -> np.ndarray:
+        """[N, 2] m, u_n after n_done steps."""
+        return self.u.to_numpy()[n_done % 2]
+
+    def velocity(self) -> np.ndarray:
+        """[N, 2] m/s, the last half-step velocity."""
+        return self.v.to_numpy()
+
+
+class Record:
+    """Receiver traces ([n_receivers, steps], at least one row), the running tallies and the last
+    energy sample."""
+
+    def __init__(self, n_receivers: int, steps: int, real):
+        self.trace = ti.Vector.field(2, real, shape=(max(n_receivers, 1), steps))
+        self.tally = ti.field(ti.f64, shape=len(TALLIES))
+        self.kinetic = ti.field(ti.f64, shape=())
+        self.potential = ti.field(ti.f64, shape=())
+
+    def read(self) -> dict:
+        """The tallies and the last energy sample by name (J, m, count: floats)."""
+        out = dict(zip(TALLIES, self.tally.to_numpy().tolist()))
+        out.update(kinetic=float(self.kinetic[None]), potential=float(self.potential[None]))
+        return out
