@@ -7,7 +7,7 @@ from conftest import make_scene
 
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
-from taichigran.pipeline.run_scene import simulate
+from taichigran.pipeline.run_scene import run_scene, simulate
 from taichigran.simulation import model as model_mod
 
 D = 0.70e-3
@@ -91,7 +91,6 @@ def test_batched_realisations_match_separate_runs():
 
 
 def test_realisations_are_written_each_in_its_own_frame(tmp_path):
-    from taichigran.pipeline.run_scene import run_scene
     scene = make_scene(run={"realisations": 3, "duration": 5e-6})
     run_scene(scene, tmp_path, render=False, fit=False, progress=False)
     tr = np.load(tmp_path / "traces.npz")

@@ -10,6 +10,7 @@ from taichigran.errors import SimulationError
 from taichigran.geometry.build import build_packing
 from taichigran.physics import lattice as theory
 from taichigran.pipeline.run_scene import simulate
+from taichigran.simulation import model as model_mod
 
 D = 0.70e-3
 ROW = math.sqrt(3) / 2 * D
@@ -41,8 +42,9 @@ def test_long_wavelength_p_speed_is_eq10():
 def test_400khz_arrival_follows_dispersion_not_eq10(dt_safety):
     """At 0.6 f_max the lattice's group velocity is 25 % below Eq. 10; the direct wave 30 grains
     from the source travels at the group velocity of the lattice as the scheme discretises it in
-    time (PHYSICS.md; theory.group_velocity with dt), which at dt_safety 0.5 is 6 % above the
-    continuous-time value. Nearer receivers read lower: the 2D near field delays the envelope."""
+    time (docs/model.md, 'Dispersion of the time-discretised lattice'; theory.group_velocity with
+    dt), which at dt_safety 0.5 is 6 % above the continuous-time value. Nearer receivers read
+    lower: the 2D near field delays the envelope."""
     sim = simulate(make_scene(packing={"width": 50e-3, "height": 30e-3}, boundary={"kind": "absorbing"},
                               source={"position": [15e-3, 15e-3]},
                               receivers=[{"position": [15e-3 + d, 15e-3]} for d in (7e-3, 14e-3, 21e-3)],
@@ -95,7 +97,6 @@ def test_time_step_above_critical_blows_up_with_clear_error():
 
 def test_critical_step_of_lattice_matches_theory():
     """Lanczos estimate of omega_max against sqrt(6 Kn / m) (free lattice, Fig. 2)."""
-    from taichigran.simulation import model as model_mod
     scene = make_scene(packing={"width": 20e-3, "height": 20e-3}, boundary={"kind": "free"})
     p = build_packing(scene.packing, D)
     m = model_mod.build_model(scene, p)
@@ -107,7 +108,6 @@ def test_highest_frequency_with_shear_springs_is_the_models(ks):
     """With Ks and rotation the lattice's highest frequency is not sqrt(6 Kn / m) (668.6 kHz): at
     Ks = 1e9 N/m it is the spin of every grain alike at q = 0, sqrt(24 Ks / m) = 772 kHz; at 0.5e9 the
     M point, 687 kHz. Against the largest eigenvalue of the model's own M^-1/2 K M^-1/2 (box, 770 kHz)."""
-    from taichigran.simulation import model as model_mod
     scene = make_scene(packing={"width": 20e-3, "height": 20e-3}, boundary={"kind": "free"},
                        material={"shear_stiffness": ks})
     m = model_mod.build_model(scene, build_packing(scene.packing, D))
@@ -144,9 +144,10 @@ def test_matched_dashpot_absorbs_the_reflection():
     """Receiver 1 (10 grains from the source, 5 from the wall): the reflected wave is the trace
     minus that of a domain 14 mm larger on every side (same lattice), where nothing has come back
     yet. Energy absorbed = 1 - E_reflected(absorbing) / E_reflected(rigid), as in the paper's
-    Fig. 4(c). A crude prototype reached about 73 %; the 1D theory (PHYSICS.md) says the 400 kHz
-    band is hard for a dashpot. Eq. 11 as printed (46 times too weak) hardly absorbs: what it
-    'gains' against the rigid wall at one receiver is the free surface's other reflection."""
+    Fig. 4(c). A crude prototype reached about 73 %; the 1D theory (docs/model.md, 'Dashpot on a
+    1D chain') says the 400 kHz band is hard for a dashpot. Eq. 11 as printed (46 times too weak)
+    hardly absorbs: what it 'gains' against the rigid wall at one receiver is the free surface's
+    other reflection."""
     w, h = 30 * D, 32 * ROW + D
     grow = (20 * D, 24 * ROW)
     ref, _ = _receiver1("rigid", w + 2 * grow[0], h + 2 * grow[1], shift=grow)

@@ -1,12 +1,14 @@
 """`python -m taichigran bench`: speed against accuracy, in figures (not timed tests).
 
 1. Throughput, grain-steps per second, of the triangular lattice of Table 1 grains at N = 1e3 ... 1e6,
-   f32 and f64, on one and on all threads, beside the same step written with vectorised NumPy, all in
-   one run so that the ratios hold on a noisy machine; with the fraction of the memory-bandwidth
-   bound (bytes a grain-step must move / a large copy's bandwidth).
+   f32 and f64, on one and on all threads, beside the NumPy reference stepper (`simulation.reference`,
+   its forces gathered as the kernels gather them), all in one run so that the ratios hold on a noisy
+   machine; with the fraction of the memory-bandwidth bound (bytes a grain-step must move / a large
+   copy's bandwidth).
 2. Accuracy of the same step: receiver-trace error against a reference (f64, dt_safety 0.02) and the
    error of the measured wave speed against the lattice's dispersion relation, for dt_safety 0.05 ...
-   0.95 in f32 and f64; charted as wall time per simulated microsecond against trace error.
+   0.95 in f32 and f64; charted as wall time per simulated microsecond against trace error
+   (`viz.bench_chart`).
 3. The bundled scenes end to end (`python -m taichigran scene`), cold and with Taichi's kernel cache
    warm, split by phase.
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -27,18 +30,21 @@ from taichigran.backend import init_taichi
 from taichigran.config import scene as scene_mod
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
-from taichigran.io.atomic import save_figure, save_json
+from taichigran.io.atomic import save_json
 from taichigran.physics import lattice as theory
 from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation import reference
 from taichigran.simulation.solver import Solver
+from taichigran.viz.bench_chart import bench_chart
 
-D = 0.70e-3
-ROW = math.sqrt(3) / 2 * D
+TABLE1 = scene_mod.Material()           # the grains of Table 1, from the one place for defaults
+D = TABLE1.diameter                     # m
+ROW = math.sqrt(3) / 2 * D              # m, row spacing of the triangular lattice
+F0 = scene_mod.Source().frequency       # Hz, the default source's centre frequency
 
 
-def lattice_scene(width, height, *, precision="f32", boundary="free", frequency=400e3, dt_safety=0.5,
+def lattice_scene(width, height, *, precision="f32", boundary="free", frequency=F0, dt_safety=0.5,
                   duration=20e-6, receivers=None, arch="cpu", energy_samples=200):
     cx, cy = width / 2, height / 2
     raw = {"name": "bench", "packing": {"width": width, "height": height},
@@ -94,7 +100,6 @@ def bandwidth() -> dict:
     Taichi (all threads)."""
     import taichi as ti
 
-
     a = np.ones(32 * 2 ** 20)                            # 256 MB
     b = np.empty_like(a)
     np.copyto(b, a)
@@ -135,7 +140,7 @@ def bytes_per_grain_step(model, precision) -> int:
 
 
 def run_throughput(sizes, arch, progress) -> list[dict]:
-
+    """Per size and precision: taichigran on one and on all threads, and the NumPy stepper."""
     rows = []
     for n in sizes:
         for precision in ("f32", "f64"):
@@ -167,7 +172,6 @@ REFERENCE_SAFETY = 0.02     # the reference run: f64, dt_safety 0.02
 def run_accuracy(safeties, arch, progress) -> list[dict]:
     from scipy.interpolate import CubicSpline
 
-
     def scene(safety, precision):
         return lattice_scene(30e-3, 30e-3, precision=precision, boundary="rigid", dt_safety=safety,
                              duration=30e-6, arch=arch, energy_samples=4,   # time the steps, not I/O
@@ -176,7 +180,7 @@ def run_accuracy(safeties, arch, progress) -> list[dict]:
     ref = simulate(scene(REFERENCE_SAFETY, "f64"))
     spline = CubicSpline(ref.result.t, ref.result.traces, axis=1)
     m = ref.summary["grain_mass"]
-    group = theory.group_velocity(400e3, 0.0, 3e9, m, D, "P")["group"]
+    group = theory.group_velocity(F0, 0.0, TABLE1.normal_stiffness, m, D, "P")["group"]
     rows = []
     for precision in ("f64", "f32"):
         for safety in safeties:
@@ -199,7 +203,7 @@ def run_accuracy(safeties, arch, progress) -> list[dict]:
     return rows
 
 
-def _energy_envelope(traces, dt, frequency=400e3):
+def _energy_envelope(traces, dt, frequency=F0):
     """|v|^2 smoothed over one source period: the energy envelope an RTE fit compares."""
     w = max(1, int(round(1 / (frequency * dt))))
     e = np.sum(traces ** 2, axis=-1)
@@ -233,50 +237,9 @@ def run_scenes(progress) -> list[dict]:
 # ---------------------------------------------------------------------------------------------
 
 
-def chart(result: dict, path: Path) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    ax = axes[0]
-    rows = result.get("throughput", [])
-    for precision, style in (("f32", "-"), ("f64", "--")):
-        sel = [r for r in rows if r["precision"] == precision]
-        if not sel:
-            continue
-        n = [r["grains"] for r in sel]
-        ax.plot(n, [r["taichi_default"] for r in sel], "o" + style, color="C0", label=f"taichigran {precision}")
-        ax.plot(n, [r["numpy"] for r in sel], "s" + style, color="C1", label=f"NumPy {precision}")
-    ax.axhline(2.8e8, color="grey", lw=0.8, ls=":")
-    ax.text(1e3, 2.9e8, "numba parallel, 2 cores (MEASURED.md)", fontsize=7, color="grey")
-    ax.set(xscale="log", yscale="log", xlabel="grains", ylabel="grain-steps / s",
-           title="Throughput (triangular lattice, this machine)")
-    ax.legend(fontsize=8)
-    ax = axes[1]
-    for precision, marker in (("f64", "o"), ("f32", "^")):
-        sel = [r for r in result.get("accuracy", []) if r["precision"] == precision]
-        if not sel:
-            continue
-        ax.plot([r["wall_per_simulated_us"] * 1e3 for r in sel], [r["trace_error"] for r in sel],
-                marker + "-", label=precision)
-        for r in sel:
-            ax.annotate(f"{r['dt_safety']:.2f}", (r["wall_per_simulated_us"] * 1e3, r["trace_error"]),
-                        fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.set(xscale="log", yscale="log", xlabel="wall time per simulated microsecond (ms)",
-           ylabel=f"receiver-trace error vs f64, dt_safety {REFERENCE_SAFETY}",
-           title="Speed against accuracy (labels: dt_safety)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 def run(*, quick=False, arch="cpu", skip=(), progress=print) -> dict:
     sizes = (1_000, 10_000, 100_000) if quick else (1_000, 10_000, 100_000, 1_000_000)
     safeties = (0.05, 0.25, 0.5, 0.95) if quick else (0.05, 0.1, 0.25, 0.5, 0.75, 0.95)
-    import platform
     result = {"units": "grain-steps per second; seconds; bytes", "arch": arch, "quick": quick,
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version()}}
     if "throughput" not in skip:
@@ -332,5 +295,5 @@ def bench_to_files(*, quick=False, arch="cpu", skip=(), json_path=Path("media/be
             result["bandwidth_bytes_per_s"] = previous["bandwidth_bytes_per_s"]
     save_json(json_path, result)
     if "throughput" in result or "accuracy" in result:
-        chart(result, chart_path)
+        bench_chart(result, chart_path, REFERENCE_SAFETY)
     return table(result)

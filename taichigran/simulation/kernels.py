@@ -11,7 +11,8 @@ One fused pass per step does, for every grain i at once (docs/model.md, 'Time in
     source_work += dt v_mid . F_src,  absorbed += dt c_i v_mid^2,  trace[r, n] = v_mid
 with v_mid = (v_{n-1/2} + v_{n+1/2}) / 2. Forces are gathered per grain (each contact listed from both
 sides), so the pass needs no atomics but for the tallies. Fusing force, update, dashpots, source and
-receivers into one pass was chosen after measuring (docs/benchmarks.md, 'Memory bandwidth').
+receivers into one pass was chosen after measuring: it moves the fewest bytes per grain-step
+(docs/benchmarks.md, 'Memory bandwidth').
 
 Passes: `fused_steps` (`count` steps per launch, parallel over grains), `serial_steps` (any number of
 steps in one single-threaded launch: small models, docs/benchmarks.md, 'Kernel launch cost'),

@@ -1,5 +1,6 @@
 """The model: everything that does not change during a run, laid out for the kernels (NumPy arrays;
-`solver` copies them into Taichi fields). Built from a scene and its packing.
+`kernels.ModelFields` copies them into Taichi fields; what a step changes is the `state.State`).
+Built from a scene and its packing (`build_model`: the contact table, then the boundary).
 
 Per grain i (N grains): `mass` [N] (kg), `inertia` [N] (kg m^2, disks: m R^2 / 2), `radius` [N] (m),
 `wall_k` [N, 2] (N/m, stiffness of the rigid walls a grain touches, along x and y), `damping` [N, 2]
@@ -178,18 +179,33 @@ def _outermost(packing: Packing, edge: int) -> np.ndarray:
 
 
 def build_model(scene, packing: Packing) -> Model:
-    if scene.boundary.kind == "layer":     # grains added outside the region (taichigran.layer)
+    """The model of `scene` on `packing` (extended by the graded layer when the boundary is one)."""
+    layer_ext = None
+    if scene.boundary.kind == "layer":     # grains added outside the region (geometry.layer)
         layer_ext = layer_mod.extend(packing, scene.boundary.layer_grains, scene.material.diameter,
                                      region=(scene.packing.width, scene.packing.height))
         packing = layer_ext.packing
-    mat, n = scene.material, packing.n
-    thickness = mat.thickness
+    mat = scene.material
     radius = packing.radius
-    mass = mat.density * np.pi * radius ** 2 * thickness
-    inertia = 0.5 * mass * radius ** 2
+    mass = mat.density * np.pi * radius ** 2 * mat.thickness
+    initial = mat.initial_overlap if mat.contact_law == "contact" else 0.0
+    neighbour, normal, overlap, lattice = contact_table(packing, initial)
+    wall_k, damping, boundary, c_n = _boundary(scene, packing, mass, lattice, layer_ext)
+    source_id = packing.nearest(scene.source.position)
+    receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)
+    return Model(packing=packing, mass=mass, inertia=0.5 * mass * radius ** 2, radius=radius,
+                 neighbour=neighbour, normal=normal, overlap=overlap, wall_k=wall_k, damping=damping,
+                 boundary=boundary, k_n=mat.normal_stiffness, k_s=mat.shear_stiffness,
+                 contact_law=mat.contact_law, source_id=source_id, receiver_ids=receiver_ids,
+                 dashpot_coefficient=c_n, lattice=lattice)
 
-    # neighbour table: each contact from both sides
-    i, j = packing.contacts.T
+
+def contact_table(packing: Packing, initial_overlap: float = 0.0):
+    """Each contact from both sides, per grain: neighbour [N, S] (-1: empty slot), normal [N, S, 2]
+    (unit, from the grain to its neighbour), overlap [N, S] (m, rest overlap plus `initial_overlap`),
+    and whether the packing is a triangular lattice (with vacancies or not): then slot s holds the
+    neighbour in direction s x 60 degrees, so the kernels know every normal at compile time."""
+    n, (i, j) = packing.n, packing.contacts.T
     both_i = np.concatenate([i, j])
     both_j = np.concatenate([j, i])
     both_ov = np.concatenate([packing.overlap, packing.overlap])
@@ -199,8 +215,6 @@ def build_model(scene, packing: Packing) -> Model:
     slots = max(int(counts.max()) if len(counts) else 0, 1)
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     slot = np.arange(len(both_i)) - start[both_i]
-    # a triangular lattice (with vacancies or not): slot s holds the neighbour in direction s x 60
-    # degrees, so the kernels know every normal at compile time and read none from memory
     d = packing.xy[both_j] - packing.xy[both_i]
     angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
     code = np.mod(np.rint(angle), 6).astype(np.int64)
@@ -213,10 +227,16 @@ def build_model(scene, packing: Packing) -> Model:
     overlap = np.zeros((n, slots))
     neighbour[both_i, slot] = both_j
     normal[both_i, slot] = d / np.linalg.norm(d, axis=1)[:, None]
-    overlap[both_i, slot] = both_ov + (mat.initial_overlap if mat.contact_law == "contact" else 0.0)
+    overlap[both_i, slot] = both_ov + initial_overlap
+    return neighbour, normal, overlap, lattice
 
-    # boundaries: gaps to the left, bottom, right, top edges of the box
-    gaps = packing.edge_gaps()
+
+def _boundary(scene, packing: Packing, mass: np.ndarray, lattice: bool, layer_ext):
+    """wall_k [N, 2] (N/m), damping [N, 2] (kg/s), boundary [N] (0 interior, 1 absorbing, 2 rigid
+    wall) and the normal dashpot coefficient c_n (kg/s, 0 if none) of the scene's boundary kind
+    (docs/model.md, 'Rigid boundary', 'Absorbing boundary')."""
+    mat, n, radius = scene.material, packing.n, packing.radius
+    gaps = packing.edge_gaps()             # to the left, bottom, right, top edges of the box
     wall_k = np.zeros((n, 2))
     damping = np.zeros((n, 2))
     boundary = np.zeros(n, np.int8)
@@ -243,11 +263,4 @@ def build_model(scene, packing: Packing) -> Model:
     elif kind == "layer":                  # graded mass-proportional damping, matched dashpot at its end
         damping, boundary, c_n = layer_mod.damping(layer_ext, mass, mat.normal_stiffness,
                                                    scene.boundary.layer_damping, scene.boundary.layer_power)
-
-    source_id = packing.nearest(scene.source.position)
-    receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)
-    return Model(packing=packing, mass=mass, inertia=inertia, radius=radius, neighbour=neighbour,
-                 normal=normal, overlap=overlap, wall_k=wall_k, damping=damping, boundary=boundary,
-                 k_n=mat.normal_stiffness, k_s=mat.shear_stiffness, contact_law=mat.contact_law,
-                 source_id=source_id, receiver_ids=receiver_ids, dashpot_coefficient=c_n,
-                 lattice=lattice)
+    return wall_k, damping, boundary, c_n
