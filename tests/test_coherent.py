@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from taichigran.analysis import coherent
+from taichigran.analysis import coherent, stations
 from taichigran.analysis.arrivals import band_pass
 
 F0, DELAY, A = 400e3, 3e-6, 0.7e-3           # Hz, s, m
@@ -166,6 +166,6 @@ def test_one_realisation_of_a_disordered_packing_says_so():
 
 
 def test_station_table_needs_equal_realisations():
-    assert coherent.station_table([0, 0, 1, 1]).tolist() == [[0, 1], [2, 3]]
+    assert stations.station_table([0, 0, 1, 1]).tolist() == [[0, 1], [2, 3]]
     with pytest.raises(ValueError, match="same receivers"):
-        coherent.station_table([0, 0, 1])
+        stations.station_table([0, 0, 1])

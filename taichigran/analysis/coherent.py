@@ -11,24 +11,26 @@ is the extinction length, scattering and absorption together: the coherent term 
 exp(-r / l), so without absorption l_ext is the RTE's mean free path l, measured with no RTE.
 
 Method, per wave (P: the radial velocity on rays within 22.5 degrees of the force, S: the
-transverse velocity on rays within 22.5 degrees of its normal). Arrays: t [nt] (s), traces
-[n_realisations, nt] of one station (one receiver of a ring, the same place in every realisation).
+transverse velocity on rays within 22.5 degrees of its normal; steps 1-2 are in
+`taichigran.analysis.stations`). Arrays: t [nt] (s), traces [n_realisations, nt] of one station (one
+receiver of a ring, the same place in every realisation).
 
 1. Each station's traces are band-passed (zero-phase Gaussian, sd 0.35 f0, f0 the source
    frequency in Hz), windowed around the coherent arrival (the peak of the averaged envelope between
    the source delay plus r / v_high and r / v_low, the stations of one ring together): 2 periods
    before and after, plus 5 % and 25 % of the travel time for dispersion, cosine ramps of half a
    period, ending before the first wall echo in a rigid box; then Fourier transformed on a grid f
-   in [0.5, 1.25] f0.
+   in [0.7, 1.25] f0.
 2. Each realisation's receiver grain sits at its own distance r_k from its source grain: its
    spectrum is moved to the station's mean distance rbar by exp(i 2 pi f (r_k - rbar) / v_align)
    (r_k / rbar)^(1/2) before the average C(f). The spread of the realisations gives the noise of the
    average, sigma^2 / N; a station counts where |C(f0)| >= snr_min sigma / sqrt(N).
-3. Phase psi(f) of C exp(i 2 pi f (delay + rbar / v_ref)) unwrapped along f from 0.5 f0, and across
-   the stations of a ray at 0.5 f0 (v_ref: the group velocity there, where phase and group speeds
+3. Phase psi(f) of C exp(i 2 pi f (delay + rbar / v_ref)) unwrapped along f from 0.7 f0, and across
+   the stations of a ray at 0.7 f0 (v_ref: the group velocity there, where phase and group speeds
    nearly agree, so adjacent stations differ by less than half a cycle). Then, fitted over the
-   stations with one intercept per ray: 1 / v_phase = 1 / v_ref - (d psi / d r) / omega0 and
-   1 / v_group = 1 / v_ref - d (d psi / d omega) / d r at f0.
+   stations with one intercept per ray: 1 / v_phase = 1 / v_ref - (d psi / d r) / omega0. The group
+   velocity: the slope of the arrival time (the peak of the averaged envelope band-passed at f0, sd
+   0.2 f0, as `arrivals.pick`) against distance.
 4. ln(|C(f0)| rbar^(1/2)) = a_ray - r / (2 l_ext), with |C|^2 debiased by the noise sigma^2 / N.
 
 Intervals: jackknife over realisations (`taichigran.analysis.uncertainty`), the station choice and
@@ -42,17 +44,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import hilbert
 
-from taichigran.analysis.arrivals import band_pass, first_reflection_distance
+from taichigran.analysis.arrivals import first_reflection_distance
+from taichigran.analysis.stations import F_LOW, arrivals, average, collect, station_table
 from taichigran.analysis.uncertainty import jackknife
 
-CONE = math.radians(22.5)    # rays within this angle of the force axis (P) or its normal (S)
-F_LOW, F_HIGH = 0.5, 1.25    # spectral band, in source frequencies
-GROUP_BAND = 0.2             # group delay from the phase slope over (1 +- this) f0
-PREFILTER = 0.35             # Gaussian band-pass (sd in source frequencies) before the window
-HALF_WINDOW = 2.0            # source periods either side of the coherent arrival
-SPREAD = (0.05, 0.25)        # and this fraction of the travel time before and after (dispersion)
+GROUP_BAND = 0.2             # the phase needs the wave above the noise up to (1 + this) f0
 DECAY_MIN = 0.1              # deterministic field: less amplitude decay than this is no extinction
 
 
@@ -92,105 +89,6 @@ class CoherentWave:
 NAN2 = (math.nan, math.nan)
 
 
-def station_table(realisation):
-    """Trace indices [n_realisations, m]: station j of realisation k (traces listed per realisation,
-    the same receivers in each)."""
-    real = np.asarray(realisation).astype(int).ravel()
-    ids = np.unique(real)
-    rows = [np.flatnonzero(real == k) for k in ids]
-    if len({len(r) for r in rows}) != 1:
-        raise ValueError("every realisation must hold the same receivers")
-    return np.stack(rows)
-
-
-def _grid(f0, width):
-    """Frequency grid (Hz) over [F_LOW, F_HIGH] f0 through f0, fine enough for a window `width` s."""
-    df = min(1.0 / (16.0 * width), f0 / 100.0)
-    return f0 + df * np.arange(-math.ceil((1 - F_LOW) * f0 / df), math.ceil((F_HIGH - 1) * f0 / df) + 1)
-
-
-def _spectra(t, x, window, freqs, ramp):
-    """Fourier transform [n, nf] (units of x times s) of x [n, nt] over t in window (s), with
-    cosine ramps of `ramp` s at the ends."""
-    sel = (t >= window[0]) & (t <= window[1])
-    ts = t[sel]
-    edge = np.minimum(ts - window[0], window[1] - ts) / ramp
-    w = np.where(edge < 1, 0.5 - 0.5 * np.cos(np.pi * np.clip(edge, 0, 1)), 1.0) * (t[1] - t[0])
-    return (x[:, sel] * w) @ np.exp(-2j * math.pi * np.outer(ts, freqs))
-
-
-@dataclass
-class _Stations:
-    """One wave's stations: spectra [s, n_real, nf] (m), distances r [s, n_real] and rbar [s] (m),
-    ray index and azimuth (rad) [s], on the grid freqs [nf] (Hz) with f0 at index i0."""
-
-    freqs: np.ndarray
-    i0: int
-    spectra: np.ndarray
-    r: np.ndarray
-    rbar: np.ndarray
-    ray: np.ndarray
-    azimuth: np.ndarray
-
-
-def _arrivals(t, x, rbar, f0, delay, speeds, t_end):
-    """Arrival time (s) of the coherent wave per station: the peak of the band-passed average's
-    envelope, summed over the stations of one distance (within 10 %), between delay + r / v_high and
-    delay + r / v_low. x: [s, n_real, nt] traces."""
-    coh = np.abs(hilbert(band_pass(t, x.mean(axis=1)[..., None], f0)[..., 0], axis=-1)) ** 2
-    out = np.full(len(rbar), np.nan)
-    ring = np.round(np.log(rbar) / math.log(1.1)).astype(int)
-    for k in np.unique(ring):
-        idx = np.flatnonzero(ring == k)
-        r = float(rbar[idx].mean())
-        sel = (t >= delay + r / speeds[1]) & (t <= min(delay + r / speeds[0], t_end[idx].min()))
-        if sel.any():
-            out[idx] = t[sel][np.argmax(coh[idx].sum(axis=0)[sel])]
-    return out
-
-
-def _collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end):
-    """Stations of `wave` on the rays of its cone (unit: [m, 2] source-to-station directions, the
-    force direction last), windowed +- HALF_WINDOW periods around the coherent arrival (ending before
-    t_end [m]) and transformed. None if there are none."""
-    force, unit = unit[-1], unit[:-1]
-    cos = np.abs(unit @ force)
-    on = np.flatnonzero(cos >= math.cos(CONE) if wave == "P" else cos <= math.sin(CONE))
-    if not on.size:
-        return None
-    comp = unit if wave == "P" else np.column_stack([-unit[:, 1], unit[:, 0]])
-    x = np.stack([velocity[table[:, j]] @ comp[j] for j in on])               # [s, n_real, nt]
-    x = band_pass(t, x[..., None], f0, PREFILTER)[..., 0]
-    rbar = distance[table[:, on]].mean(axis=0)
-    t_arr = _arrivals(t, x, rbar, f0, delay, speeds, t_end[on])
-    half = HALF_WINDOW / f0
-    travel = np.maximum(t_arr - delay, 0.0)
-    ta = np.maximum(t_arr - half - SPREAD[0] * travel, t[0])
-    tb = np.minimum(t_arr + half + SPREAD[1] * travel, t_end[on])
-    ok = np.isfinite(t_arr) & (tb <= t[-1]) & (tb - ta >= half)
-    if not ok.any():
-        return None
-    freqs = _grid(f0, float(np.max(tb[ok] - ta[ok])))
-    spectra = np.stack([_spectra(t, x[i], (ta[i], tb[i]), freqs, 0.5 / f0) for i in np.flatnonzero(ok)])
-    rows = on[ok]
-    az = np.arctan2(unit[rows, 1], unit[rows, 0])
-    r = distance[table[:, rows]].T
-    return _Stations(freqs, int(np.argmin(np.abs(freqs - f0))), spectra, r, r.mean(axis=1), _rays(az), az)
-
-
-def _coherent(st, keep, v_align):
-    """Average spectra C [s, nf] over realisations `keep`, each moved to its station's mean distance,
-    and the noise of that average sigma^2 / N [s, nf] (zero for one realisation)."""
-    x = st.spectra[:, keep]
-    r = st.r[:, keep]
-    shift = np.exp(2j * math.pi * st.freqs * ((r - st.rbar[:, None]) / v_align)[..., None])
-    x = x * shift * np.sqrt(r / st.rbar[:, None])[..., None]
-    c = x.mean(axis=1)
-    n = len(keep)
-    noise = np.sum(np.abs(x - c[:, None]) ** 2, axis=1) / ((n - 1) * n) if n > 1 else np.zeros(c.shape)
-    return c, noise
-
-
 def _phase(st, c, v_ref, delay):
     """Reduced phase psi [s, nf] of C exp(i 2 pi f (delay + rbar / v_ref)), unwrapped along f and
     across the stations of each ray (ordered by distance) at the lowest frequency."""
@@ -215,7 +113,7 @@ def _delay_slope(psi, freqs, f_lo, f_hi):
 def _estimate(st, keep, choice, v_ref, v_align, delay, deterministic):
     """(alpha = 1 / (2 l_ext) in 1/m, 1 / v_phase, 1 / v_group in s/m) from realisations `keep`
     on the stations chosen (choice = (amplitude mask, phase mask)). NaN where not enough stations."""
-    c, noise = _coherent(st, keep, v_align)
+    c, noise = average(st, keep, v_align)
     f0 = st.freqs[st.i0]
     a2 = np.abs(c[:, st.i0]) ** 2 - noise[:, st.i0]
     use_a = choice[0] & (a2 > 0)
@@ -230,12 +128,16 @@ def _estimate(st, keep, choice, v_ref, v_align, delay, deterministic):
     if use_p.any():
         psi = _phase(st, c, v_ref, delay)[use_p]
         r, ray = st.rbar[use_p], st.ray[use_p]
-        tau = _delay_slope(psi, st.freqs, (1 - GROUP_BAND) * f0, (1 + GROUP_BAND) * f0)
         if _fits_slope(r, ray):
             s_ph = 1.0 / v_ref - _slope(psi[:, st.i0], r, ray) / (2 * math.pi * f0)
-            s_gr = 1.0 / v_ref - _slope(tau, r, ray)
+    use_g = choice[0]
+    if use_g.any():
+        t_arr = arrivals(st.t, st.banded[:, keep].mean(axis=1), st.ring, st.search)[use_g]
+        r, ray = st.rbar[use_g], st.ray[use_g]
+        if _fits_slope(r, ray):
+            s_gr = _slope(t_arr, r, ray)
         else:       # one distance per ray: the travel time from the source delay
-            s_gr = float(np.mean((r / v_ref - tau) / r))
+            s_gr = float(np.mean((t_arr - delay) / r))
     return alpha, s_ph, s_gr
 
 
@@ -250,26 +152,21 @@ def _choose(st, c, noise, snr_min):
 
 
 def _reference_speeds(st, choice, v_guess, delay, n):
-    """v_ref: the group velocity between 0.5 and 0.7 f0 (phase and group nearly agree there), from the
-    guess's reduced phase; v_align: the phase velocity at f0 found with it."""
+    """v_ref: the group velocity between F_LOW and F_LOW + 0.2 f0 (phase and group nearly agree
+    there), from the guess's reduced phase; v_align: the phase velocity at f0 found with it."""
     f0 = st.freqs[st.i0]
-    c, _ = _coherent(st, np.arange(n), v_guess)
+    c, _ = average(st, np.arange(n), v_guess)
     use = choice[1]
     v_ref = v_guess
     if use.any() and _fits_slope(st.rbar[use], st.ray[use]):
         psi = _phase(st, c, v_guess, delay)[use]
-        s = 1.0 / v_guess - _slope(_delay_slope(psi, st.freqs, F_LOW * f0, 0.7 * f0), st.rbar[use], st.ray[use])
+        tau = _delay_slope(psi, st.freqs, F_LOW * f0, (F_LOW + 0.2) * f0)
+        s = 1.0 / v_guess - _slope(tau, st.rbar[use], st.ray[use])
         if s > 0 and 0.5 * v_guess < 1 / s < 2 * v_guess:
             v_ref = 1.0 / s
     _, s_ph, _ = _estimate(st, np.arange(n), choice, v_ref, v_ref, delay, True)
     v_align = 1.0 / s_ph if s_ph > 0 and 0.5 * v_ref < 1 / s_ph < 2 * v_ref else v_ref
     return v_ref, v_align
-
-
-def _rays(azimuth):
-    """Ray index per station: azimuths (rad) equal within 2 degrees share a ray."""
-    deg = np.round(np.degrees(np.asarray(azimuth)) / 2.0) * 2.0 % 360.0
-    return np.unique(deg, return_inverse=True)[1]
 
 
 def _slope(y, r, ray, w=None):
@@ -330,11 +227,13 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
     if n < 2 and not deterministic:
         return CoherentWave(**empty, notes=("one realisation of a disordered packing: the coherent "
                                             "field needs an ensemble",))
-    st = _collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end)
+    st = collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end)
     if st is None:
-        return CoherentWave(**empty, notes=(f"no {wave} station with a window for the direct wave",))
+        return CoherentWave(**empty, notes=(f"no {wave} station shows a coherent arrival (an envelope peak "
+                                            "where the direct wave can arrive): the coherent wave is below "
+                                            "the averaging noise, or no receiver lies on its rays",))
     v_guess = float(v_guess) if v_guess else math.sqrt(speeds[0] * speeds[1])
-    choice, snr = _choose(st, *_coherent(st, np.arange(n), v_guess), snr_min)
+    choice, snr = _choose(st, *average(st, np.arange(n), v_guess), snr_min)
     v_ref, v_align = _reference_speeds(st, choice, v_guess, delay, n)
     cache = {}
 
