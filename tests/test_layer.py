@@ -151,3 +151,84 @@ def test_layer_around_a_packing_with_vacancies_is_the_full_lattices():
     assert p1.n < 0.6 * p0.n
     assert np.allclose(m0.packing.xy[p0.n:], m1.packing.xy[p1.n:])   # the same layer grains
     assert np.allclose(m0.packing.box, m1.packing.box)
+
+
+# ----------------------------------------------------------------------------------------------
+# Any packing: the mirrored band
+
+
+@pytest.fixture(scope="module")
+def random_region():
+    """A small polydisperse random packing (FIRE, walls at its box), a fifth of its grains removed."""
+    from taichigran.geometry import disorder
+    base = disorder.generate("random", 7e-3, 6e-3, D, radius_spread=0.2, seed=3)
+    return disorder.with_vacancies(base, 0.2, 3)
+
+
+def _net_rest_force(p):
+    """[N, 2] sum over each grain's contacts of the rest overlap along the normal (m; no walls)."""
+    i, j = p.contacts.T
+    d = p.xy[j] - p.xy[i]
+    n = d / np.linalg.norm(d, axis=1)[:, None]
+    f = np.zeros_like(p.xy)
+    np.add.at(f, i, -p.overlap[:, None] * n)
+    np.add.at(f, j, p.overlap[:, None] * n)
+    return f
+
+
+def test_mirrored_layer_keeps_the_region_its_contacts_and_its_rest_forces(random_region):
+    """Grains, indices, radii, contacts and rest overlaps of the region unchanged; each wall contact
+    is now a contact with the grain's own image across that edge, with the wall's rest overlap, so
+    every region grain's rest force is what it was with its walls (the FIRE residual)."""
+    from taichigran.geometry import disorder
+    p = random_region
+    ext = layer.extend(p, 12, D, region=(7e-3, 6e-3))
+    q, n = ext.packing, p.n
+    assert not layer.on_lattice(p, D) and ext.n_region == n and ext.spacing == (D, D)
+    assert np.array_equal(q.xy[:n], p.xy) and np.array_equal(q.radius[:n], p.radius)
+    inner = np.all(q.contacts < n, axis=1)
+    assert np.array_equal(q.contacts[inner], p.contacts) and np.array_equal(q.overlap[inner], p.overlap)
+    seam = q.contacts[np.any(q.contacts < n, axis=1) & ~inner]
+    gaps = p.edge_gaps()
+    walls = np.argwhere(gaps <= packing_mod.CONTACT_TOLERANCE * p.radius[:, None])
+    assert len(seam) == len(walls) > 0                          # one image per wall contact
+    mirror = np.array([0, 1, 0, 1])
+    for (g, e), (a, b) in zip(walls[np.argsort(walls[:, 0], kind="stable")], seam[np.argsort(seam[:, 0])]):
+        assert a == g and np.isclose(q.radius[b], p.radius[g])
+        ax = mirror[e]
+        assert abs(q.xy[b, ax] - p.xy[g, ax]) == pytest.approx(2 * (p.radius[g] + gaps[g, e]), rel=1e-9)
+    wall_overlap = {int(g): max(-gaps[g, e], 0.0) for g, e in walls}
+    seam_ov = q.overlap[np.any(q.contacts < n, axis=1) & ~inner]
+    assert np.allclose(sorted(seam_ov), sorted(wall_overlap.values()), rtol=1e-9, atol=1e-18)
+    f = np.linalg.norm(_net_rest_force(q)[:n], axis=1) / np.mean(p.overlap)
+    assert f.max() == pytest.approx(disorder.residual_force(p), rel=1e-6, abs=1e-12)
+
+
+def test_mirrored_band_is_the_same_kind_of_packing(random_region):
+    """The band's porosity, size distribution and coordination are the region's (its images), the
+    cut edge without rattlers; damping zero in the region and rising with depth into the band."""
+    p = random_region
+    ext = layer.extend(p, 12, D, region=(7e-3, 6e-3))
+    q, n = ext.packing, p.n
+    x0, y0, x1, y1 = q.box
+    assert np.allclose((x0, y0, x1, y1), np.array(p.box) + 12 * D * np.array([-1, -1, 1, 1]))
+    solid = np.sum(np.pi * q.radius ** 2) / ((x1 - x0) * (y1 - y0))
+    region_solid = np.sum(np.pi * p.radius ** 2) / ((p.box[2] - p.box[0]) * (p.box[3] - p.box[1]))
+    assert solid == pytest.approx(region_solid, rel=0.02)
+    assert q.radius[n:].mean() == pytest.approx(p.radius.mean(), rel=0.02)
+    deep = np.all((q.xy > np.array([x0, y0]) + 2 * D) & (q.xy < np.array([x1, y1]) - 2 * D), axis=1)
+    z = q.coordination()
+    assert z[n:][deep[n:]].mean() == pytest.approx(z[:n].mean(), rel=0.08)
+    assert z[n:].min() >= 2
+    mass = 2650.0 * np.pi * q.radius ** 2
+    damp, flags, _ = layer.damping(ext, mass, 3e9, gamma_max=0.2, power=2.0)
+    assert np.all(damp[:n] == 0) and np.all(flags[:n] == 0) and np.all(flags[n:] == 1)
+    d = layer.depth(ext)[n:]                     # in D, beyond the box edges moved in by D/2
+    near = np.array([p.box[0], p.box[1]]) - q.xy[n:]
+    far = q.xy[n:] - np.array([p.box[2], p.box[3]])
+    assert np.allclose(d, np.clip(np.concatenate([near, far], axis=1) / D + 0.5, 0, None))
+    gamma = damp[n:, 1] / mass[n:]
+    inside = q.edge_gaps()[n:].min(axis=1) > q.radius[n:] * 1.001               # no end dashpot
+    g_max = 0.2 * math.sqrt(3e9 / np.median(mass))
+    assert np.allclose(gamma[inside], g_max * np.sum(np.clip(d[inside] / 12, 0, 1) ** 2, axis=1))
+    assert gamma[inside].max() > 0.5 * g_max and np.all(gamma > 0)
