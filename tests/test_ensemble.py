@@ -50,10 +50,21 @@ def test_per_realisation_splits_a_group():
 def test_realisation_interval_widens_the_profile():
     x = np.array([1.0, 1.3, 0.8, 1.1])
     out = ens.realisation_interval(lambda keep: x[keep].mean(), 4, x.mean(), (1.02, 1.08))
-    lo, hi = out["interval"]
-    assert lo < 1.02 and hi > 1.08 and out["realisations"]["n_units"] == 4
+    lo, hi = out["interval_realisations"]
+    assert lo < 1.02 and hi > 1.08 and out["realisation_spread"]["n_units"] == 4
     one = ens.realisation_interval(lambda keep: 1.0, 1, 1.0, (0.9, 1.1))
-    assert one["interval"] == [0.9, 1.1] and "one realisation" in one["realisations"]["note"]
+    assert one["interval_realisations"] == [0.9, 1.1]
+    assert "one realisation" in one["realisation_spread"]["note"]
+
+
+def test_extinction_entry_for_fit_json():
+    assert ens.extinction(None)["note"] == "not measured"
+    p = {"extinction_length": 2e-3, "extinction_interval": [1e-3, 4e-3], "finite": True, "notes": []}
+    assert ens.extinction({"P": p})["value"] == 2e-3
+    lattice = {"extinction_length": None, "finite": False, "extinction_interval": [None, None],
+               "notes": ["a perfect lattice does not scatter, so no finite l_ext"]}
+    e = ens.extinction({"P": lattice})
+    assert e["value"] is None and not e["finite"] and "perfect lattice" in e["note"]
 
 
 def test_coverage_check_finds_the_profile_too_narrow():

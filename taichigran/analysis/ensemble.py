@@ -5,6 +5,7 @@ disordered packing uses, and intervals of the fit that see the realisation-to-re
   field (`taichigran.analysis.coherent`) from a run's traces and scene, for summary.json.
 - `fit_velocity`: the transport velocity for the fit of a packing other than the perfect lattice,
   the coherent P wave's group velocity (m/s) where it was measured.
+- `extinction`: the coherent l_ext as fit.json sets it beside the RTE's l.
 - `realisation_interval`: a fit's interval widened by the jackknife over realisations
   (`taichigran.analysis.uncertainty`): l is fitted to the average over the realisations kept,
   leaving one realisation (or one of 16 blocks) out at a time.
@@ -81,14 +82,29 @@ def realisation_interval(fit_l, n, value, profile, confidence=0.95) -> dict:
     """The interval of l = `value` (m) widened by the realisation scatter.
 
     fit_l(keep) -> l (m, NaN: no result) fits the average over realisations `keep`; profile: the
-    misfit-profile interval of the fit of all n. Returns {"interval": (low, high) m, the profile and
-    the jackknife combined, "realisations": the jackknife (uncertainty.Spread.to_dict)}."""
+    misfit-profile interval of the fit of all n. Returns {"interval_realisations": (low, high) m,
+    the profile and the jackknife combined, "realisation_spread": the jackknife
+    (uncertainty.Spread.to_dict)}."""
     spread = jackknife(fit_l, n, confidence=confidence) if n > 1 else None
     if spread is None or not math.isfinite(spread.se):
         why = "one realisation" if n < 2 else "a leave-out fit had no result"
-        return {"interval": list(profile), "realisations": {"n_units": int(n), "method": "none", "note":
-                f"{why}: the interval leaves out the realisation-to-realisation scatter"}}
-    return {"interval": list(combine(value, profile, spread, confidence)), "realisations": spread.to_dict()}
+        return {"interval_realisations": list(profile), "realisation_spread": {
+            "n_units": int(n), "method": "none",
+            "note": f"{why}: the interval leaves out the realisation-to-realisation scatter"}}
+    return {"interval_realisations": list(combine(value, profile, spread, confidence)),
+            "realisation_spread": spread.to_dict()}
+
+
+def extinction(coherent_run: dict | None) -> dict:
+    """The coherent P wave's l_ext for fit.json, beside the RTE's l: {"value" m or None, "interval",
+    "finite", "note"} from `measure_run`'s dict (None: not measured)."""
+    p = (coherent_run or {}).get("P") or {}
+    if not p:
+        return {"value": None, "interval": [None, None], "finite": False, "note": "not measured"}
+    notes = p.get("notes") or []
+    return {"value": p.get("extinction_length") if p.get("finite") else None,
+            "interval": p.get("extinction_interval"), "finite": bool(p.get("finite")),
+            "note": notes[0] if notes else "coherent P wave, exp(-r / 2 l_ext) beyond 2D spreading"}
 
 
 def coverage_check(fit_group, n, *, size=4, count=None, confidence=0.95, seed=0) -> dict:
