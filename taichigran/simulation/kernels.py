@@ -18,6 +18,8 @@ Passes: `fused_steps` (`count` steps per launch, parallel over grains), `serial_
 steps in one single-threaded launch: small models, docs/benchmarks.md, 'Kernel launch cost'),
 `energy` (the staggered K and P after a step), `forces` (the contact forces alone, for tests).
 `taichigran.simulation.reference` is the same scheme in NumPy; the tests hold them equal to round-off.
+The argument objects are plain classes: `ti.data_oriented` would hook every attribute look-up, which
+Taichi makes several of per argument at each launch (tens of microseconds a launch).
 """
 # no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
 
@@ -85,26 +87,26 @@ class ModelFields:
     receiver_slot [N] (row of the trace, -1: none). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 
-    def __init__(self, model, scheme: Scheme, precision: str):
+    def __init__(self, model, scheme: Scheme):
         real, dt, n = scheme.real, scheme.dt, model.n
         self.receiver_grains, self.receiver_index = np.unique(model.receiver_ids, return_inverse=True)
         self.neighbour = _upload(model.neighbour_or_self(), ti.i32)
         if not scheme.lattice:
-            self.normal = _upload(model.normal, real, precision, vector=True)
-        self.mass = _upload(model.mass, real, precision)
+            self.normal = _upload(model.normal, real, vector=True)
+        self.mass = _upload(model.mass, real)
         if not scheme.uniform_mass:
-            self.h_m = _upload(dt / model.mass, real, precision)
+            self.h_m = _upload(dt / model.mass, real)
         if scheme.contact_law:
-            self.overlap = _upload(model.overlap, real, precision)
+            self.overlap = _upload(model.overlap, real)
         if scheme.rotation:
-            self.radius = _upload(model.radius, real, precision)
-            self.h_i = _upload(dt / model.inertia, real, precision)
-            self.inertia = _upload(model.inertia, real, precision)
+            self.radius = _upload(model.radius, real)
+            self.h_i = _upload(dt / model.inertia, real)
+            self.inertia = _upload(model.inertia, real)
         if scheme.walls:
-            self.wall_k = _upload(model.wall_k, real, precision, vector=True)
+            self.wall_k = _upload(model.wall_k, real, vector=True)
         if scheme.damped:
-            self.damping = _upload(model.damping, real, precision, vector=True)
-            self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, precision, vector=True)
+            self.damping = _upload(model.damping, real, vector=True)
+            self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, vector=True)
         if scheme.multi_source:
             flag = np.zeros(n, np.int32)
             flag[model.source_ids] = 1
@@ -114,10 +116,10 @@ class ModelFields:
         self.receiver_slot = _upload(slot, ti.i32)
 
 
-def _upload(array: np.ndarray, dtype, precision: str = "", *, vector: bool = False):
-    """A field holding `array` (the last axis of length 2 as vectors when `vector`)."""
-    if precision:
-        array = array.astype(np.float32 if precision == "f32" else np.float64)
+def _upload(array: np.ndarray, dtype, *, vector: bool = False):
+    """A field of `dtype` holding `array` (the last axis, of length 2, as vectors when `vector`)."""
+    if dtype in (ti.f32, ti.f64):
+        array = array.astype(np.float32 if dtype == ti.f32 else np.float64)
     if vector:
         f = ti.Vector.field(2, dtype, shape=array.shape[:-1])
     else:

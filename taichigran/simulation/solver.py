@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import taichi as ti
 
 from taichigran.backend import init_taichi
 from taichigran.errors import SimulationError
@@ -55,7 +56,7 @@ class Solver:
         self.K = steps_per_launch
         self.scheme = Scheme.of(model, source, dt=dt, precision=precision)
         self.state = State(model.n, self.scheme.real, model.rotation)
-        self.fields = ModelFields(model, self.scheme, precision)
+        self.fields = ModelFields(model, self.scheme)
         self.record = Record(len(self.fields.receiver_grains), steps, self.scheme.real)
         self._first_launch = {}        # pass -> compile + first launch (s), kept out of the loop time
         self.setup_time = time.perf_counter() - t0
@@ -78,8 +79,6 @@ class Solver:
         if name in self._first_launch:
             launch(*args)
             return
-        import taichi as ti
-
         t = time.perf_counter()
         launch(*args)
         ti.sync()
@@ -91,8 +90,6 @@ class Solver:
         """Advance `steps` steps. Energy samples every `energy_every` steps (also the blow-up check),
         wavefield frames every `frame_every` steps (0: none), each also handed to
         `on_frame(t, velocity, displacement)` (e.g. a live window)."""
-        import taichi as ti
-
         every = max(energy_every, 1)
         stops = set(range(0, self.steps + 1, every)) | {self.steps}
         if frame_every:
@@ -156,10 +153,11 @@ class Solver:
     def _result(self, series: dict, frames: "dict | None", wall: dict) -> Result:
         tally = self.record.read()
         traces = self.record.trace.to_numpy()[: len(self.fields.receiver_grains)][self.fields.receiver_index]
+        if frames is not None:
+            frames = {"t": np.array(frames["t"]), "velocity": np.stack(frames["velocity"]),
+                      "displacement": np.stack(frames["displacement"])}
         return Result(t=np.arange(self.steps) * self.dt, traces=traces,
-                      energy={k: np.array(v) for k, v in series.items()},
-                      frames={k: np.stack(v) if k != "t" else np.array(v) for k, v in frames.items()}
-                      if frames is not None else None,
+                      energy={k: np.array(v) for k, v in series.items()}, frames=frames,
                       steps=self.steps, dt=self.dt, wall=wall,
                       opened_contact_steps=int(tally["open_contact_steps"]),
                       max_displacement=tally["max_displacement"], threads=self.threads)
