@@ -165,17 +165,6 @@ def random_region():
     return disorder.with_vacancies(base, 0.2, 3)
 
 
-def _net_rest_force(p):
-    """[N, 2] sum over each grain's contacts of the rest overlap along the normal (m; no walls)."""
-    i, j = p.contacts.T
-    d = p.xy[j] - p.xy[i]
-    n = d / np.linalg.norm(d, axis=1)[:, None]
-    f = np.zeros_like(p.xy)
-    np.add.at(f, i, -p.overlap[:, None] * n)
-    np.add.at(f, j, p.overlap[:, None] * n)
-    return f
-
-
 def test_mirrored_layer_keeps_the_region_its_contacts_and_its_rest_forces(random_region):
     """Grains, indices, radii, contacts and rest overlaps of the region unchanged; each wall contact
     is now a contact with the grain's own image across that edge, with the wall's rest overlap, so
@@ -200,7 +189,7 @@ def test_mirrored_layer_keeps_the_region_its_contacts_and_its_rest_forces(random
     wall_overlap = {int(g): max(-gaps[g, e], 0.0) for g, e in walls}
     seam_ov = q.overlap[np.any(q.contacts < n, axis=1) & ~inner]
     assert np.allclose(sorted(seam_ov), sorted(wall_overlap.values()), rtol=1e-9, atol=1e-18)
-    f = np.linalg.norm(_net_rest_force(q)[:n], axis=1) / np.mean(p.overlap)
+    f = np.linalg.norm(disorder.rest_forces(q, walls=False)[:n], axis=1) / np.mean(p.overlap)
     assert f.max() == pytest.approx(disorder.residual_force(p), rel=1e-6, abs=1e-12)
 
 

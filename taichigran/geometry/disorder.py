@@ -97,22 +97,28 @@ def statistics(p: Packing, normal_stiffness: float | None = None) -> dict:
     return out
 
 
-def residual_force(p: Packing) -> float:
-    """Largest net force on a grain from its rest overlaps (grains and walls), over the mean contact
-    force (dimensionless; 0 for a lattice, whose rest state carries no force)."""
-    if not len(p.contacts) or np.mean(p.overlap) < 1e-9 * np.mean(p.radius):
-        return 0.0                         # no rest forces (a lattice touching at zero overlap)
+def rest_forces(p: Packing, walls: bool = True) -> np.ndarray:
+    """[N, 2] net force on each grain from the rest overlaps of its contacts (and of the box edges it
+    overlaps, with `walls`), per unit stiffness (m): sum_c overlap_c (-n_c), n_c towards the other."""
     i, j = p.contacts.T
     dxy = p.xy[j] - p.xy[i]
     n = dxy / np.linalg.norm(dxy, axis=1)[:, None]
     f = np.zeros_like(p.xy)
     np.add.at(f, i, -p.overlap[:, None] * n)
     np.add.at(f, j, p.overlap[:, None] * n)
-    gaps = p.edge_gaps()
-    wall_ov = np.maximum(-gaps, 0.0)                  # left, bottom, right, top
-    f[:, 0] += wall_ov[:, 0] - wall_ov[:, 2]
-    f[:, 1] += wall_ov[:, 1] - wall_ov[:, 3]
-    return float(np.max(np.linalg.norm(f, axis=1)) / np.mean(p.overlap))
+    if walls:
+        wall_ov = np.maximum(-p.edge_gaps(), 0.0)          # left, bottom, right, top
+        f[:, 0] += wall_ov[:, 0] - wall_ov[:, 2]
+        f[:, 1] += wall_ov[:, 1] - wall_ov[:, 3]
+    return f
+
+
+def residual_force(p: Packing) -> float:
+    """Largest net force on a grain from its rest overlaps (grains and walls), over the mean contact
+    force (dimensionless; 0 for a lattice, whose rest state carries no force)."""
+    if not len(p.contacts) or np.mean(p.overlap) < 1e-9 * np.mean(p.radius):
+        return 0.0                         # no rest forces (a lattice touching at zero overlap)
+    return float(np.max(np.linalg.norm(rest_forces(p), axis=1)) / np.mean(p.overlap))
 
 
 def disorder_porosity(p: Packing) -> float:
