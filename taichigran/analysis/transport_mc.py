@@ -1,0 +1,164 @@
+"""Two-dimensional elastic (P-SV) radiative transfer by Monte Carlo energy particles (issue 16, item 4).
+
+The scalar RTE (Eq. 2, `taichigran.analysis.rte`) carries one kind of energy at one speed. In the
+DEM packing P and S convert at every scatterer and travel at different speeds, so energy arrives later
+than one velocity allows. The elastic RTE with isotropic scattering (Sato & Fehler, "Seismic wave
+propagation and scattering", the multiple-scattering elastic model; Margerin, Campillo & van Tiggelen
+for the equipartition argument) has two energy densities E_P, E_S (1/m^2 per unit source energy):
+
+    rates of scattering  nu_P = v_P / l_P  (from P),  nu_S = v_S / l_S  (from S)     (1/s)
+    conversions          nu_PS = p_PS nu_P,  nu_SP = p_SP nu_S                      (1/s)
+    scattered directions uniform on the circle (isotropic scattering).
+
+Equipartition in 2D. The in-plane modes of one polarisation per unit area and unit frequency are
+omega / (2 pi c^2): the S-to-P ratio of the density of states is K^2, K = v_P / v_S. At late times
+every mode holds the same energy, so E_S / E_P -> K^2 (3 for the lattice's Eq. 10 ratio sqrt 3).
+Detailed balance (no net flow between the modes at equipartition): E_P nu_PS = E_S nu_SP, hence
+
+    nu_SP = nu_PS / K^2,   p_SP = p_PS (l_S / l_P) / K   (must not exceed 1).
+
+A point force in 2D radiates energy W_S / W_P = K^2 (far-field flux omega / (rho c^2) per wave), the
+equipartition ratio already; `source_s` (the source's S fraction) defaults to K^2 / (1 + K^2).
+
+Monte Carlo: particles of equal energy start at the origin in uniform directions; free times are
+exponential with each mode's total rate; at each event a new uniform direction and, with probability
+p_PS (from P) or p_SP (from S), the other mode. The scattered energy (particles after one event or
+more) is counted in annuli at the observation times: E_m(r, t) = counts / (N area). The unscattered
+(coherent) energy is exact: exp(-r / l_m) W_m / (2 pi v_m r) delta(t - r / v_m), as in Eq. 2.
+With p_PS = 0 and an all-P source this is Eq. 2 itself (the tests check it).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Elastic:
+    """Parameters (SI): vp, vs (m/s), lp, ls (m) the scattering mean free paths of P and S, p_ps the
+    probability that a P scattering makes S, source_s the S fraction of the source energy (None:
+    K^2 / (1 + K^2), a point force)."""
+
+    vp: float
+    vs: float
+    lp: float
+    ls: float
+    p_ps: float = 0.0
+    source_s: float | None = None
+
+    @property
+    def k2(self) -> float:
+        """K^2 = (v_P / v_S)^2, the 2D equipartition ratio E_S / E_P."""
+        return (self.vp / self.vs) ** 2
+
+    @property
+    def p_sp(self) -> float:
+        """Probability that an S scattering makes P, from detailed balance."""
+        return self.p_ps * (self.ls / self.lp) * self.vs / self.vp
+
+    @property
+    def s_fraction(self) -> float:
+        return self.k2 / (1 + self.k2) if self.source_s is None else float(self.source_s)
+
+    def check(self) -> None:
+        for name in ("vp", "vs", "lp", "ls"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.p_ps <= 1 or self.p_sp > 1:
+            raise ValueError(f"conversion probabilities must lie in [0, 1]: p_PS {self.p_ps:g}, "
+                             f"p_SP {self.p_sp:g} (detailed balance p_SP = p_PS (l_S / l_P) v_S / v_P)")
+        if not 0 <= self.s_fraction <= 1:
+            raise ValueError(f"source_s must lie in [0, 1], got {self.source_s!r}")
+
+
+@dataclass(frozen=True)
+class Densities:
+    """Scattered energy densities E_P, E_S [n_r, n_t] (1/m^2 per unit source energy), averaged over
+    the annuli r_edges [n_r + 1] (m) at the times t [n_t] (s); n the number of particles."""
+
+    t: np.ndarray
+    r_edges: np.ndarray
+    p: np.ndarray
+    s: np.ndarray
+    n: int
+
+    @property
+    def r(self) -> np.ndarray:
+        """Annulus centres (m)."""
+        return 0.5 * (self.r_edges[1:] + self.r_edges[:-1])
+
+    def total(self) -> np.ndarray:
+        return self.p + self.s
+
+
+def coherent_weight(model: Elastic, r):
+    """Unscattered energy of each wave integrated over time at distance r (s/m^2): (P, S), each
+    exp(-r / l_m) W_m / (2 pi v_m r), arriving at r / v_m."""
+    r = np.asarray(r, float)
+    w_s = model.s_fraction
+    return (np.exp(-r / model.lp) * (1 - w_s) / (2 * math.pi * model.vp * r),
+            np.exp(-r / model.ls) * w_s / (2 * math.pi * model.vs * r))
+
+
+def simulate(model: Elastic, t, r_edges, n_particles=200_000, seed=0, chunk=50_000) -> Densities:
+    """Scattered E_P, E_S by Monte Carlo at times t [n_t] (s, increasing) in annuli r_edges (m)."""
+    model.check()
+    t = np.asarray(t, float)
+    r_edges = np.asarray(r_edges, float)
+    counts = np.zeros((2, len(r_edges) - 1, len(t)))
+    rng = np.random.default_rng(seed)
+    for start in range(0, int(n_particles), int(chunk)):
+        _run_chunk(model, t, r_edges, min(int(chunk), int(n_particles) - start), rng, counts)
+    area = math.pi * (r_edges[1:] ** 2 - r_edges[:-1] ** 2)
+    dens = counts / (int(n_particles) * area[None, :, None])
+    return Densities(t, r_edges, dens[0], dens[1], int(n_particles))
+
+
+def _run_chunk(model: Elastic, t, r_edges, n, rng, counts) -> None:
+    """Follow n particles to the last observation time, adding the scattered ones (after their
+    first event) to counts [2, n_r, n_t] at every observation time of each straight flight."""
+    speed = np.array([model.vp, model.vs])
+    rate = np.array([model.vp / model.lp, model.vs / model.ls])
+    switch = np.array([model.p_ps, model.p_sp])
+    mode = (rng.random(n) < model.s_fraction).astype(int)
+    x, y, clock = np.zeros(n), np.zeros(n), np.zeros(n)
+    phi = rng.uniform(0, 2 * math.pi, n)
+    scattered = np.zeros(n, bool)
+    alive = np.arange(n)
+    while alive.size:
+        m = mode[alive]
+        c = speed[m]
+        t1 = clock[alive] + rng.exponential(1.0, alive.size) / rate[m]
+        ux, uy = np.cos(phi[alive]), np.sin(phi[alive])
+        on = scattered[alive]
+        _count(counts, t, r_edges, clock[alive][on], t1[on], x[alive][on], y[alive][on],
+               c[on] * ux[on], c[on] * uy[on], m[on])
+        x[alive] += c * (t1 - clock[alive]) * ux
+        y[alive] += c * (t1 - clock[alive]) * uy
+        clock[alive] = t1
+        scattered[alive] = True
+        phi[alive] = rng.uniform(0, 2 * math.pi, alive.size)
+        flip = rng.random(alive.size) < switch[m]
+        mode[alive[flip]] = 1 - m[flip]
+        alive = alive[t1 < t[-1]]
+
+
+def _count(counts, t, r_edges, t0, t1, x, y, vx, vy, mode) -> None:
+    """Add each flight from (x, y) at t0 with velocity (vx, vy) to its annulus at every observation
+    time t0 <= t_k < t1."""
+    k0 = np.searchsorted(t, t0)
+    k1 = np.searchsorted(t, t1)
+    n_obs = k1 - k0
+    if not n_obs.sum():
+        return
+    flight = np.repeat(np.arange(len(t0)), n_obs)
+    k = np.arange(n_obs.sum()) - np.repeat(np.cumsum(n_obs) - n_obs, n_obs) + k0[flight]
+    dt = t[k] - t0[flight]
+    r = np.hypot(x[flight] + vx[flight] * dt, y[flight] + vy[flight] * dt)
+    ring = np.searchsorted(r_edges, r, side="right") - 1
+    ok = (ring >= 0) & (ring < len(r_edges) - 1)
+    n_r, n_t = counts.shape[1:]
+    flat = (mode[flight][ok] * n_r + ring[ok]) * n_t + k[ok]
+    counts += np.bincount(flat, minlength=counts.size).reshape(counts.shape)

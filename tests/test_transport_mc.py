@@ -1,0 +1,56 @@
+"""The elastic radiative transfer by Monte Carlo (analysis/transport_mc.py) against its limits:
+the exact 2D scalar solution (Eq. 2) with conversion off, energy conservation, and the 2D
+equipartition ratio E_S / E_P = (v_P / v_S)^2 from either side (detailed balance)."""
+import math
+
+import numpy as np
+import pytest
+
+from taichigran.analysis import rte
+from taichigran.analysis import transport_mc as mc
+
+EDGES = np.linspace(0.0, 14.0, 57)          # l = 1: annuli of l / 4
+AREA = math.pi * (EDGES[1:] ** 2 - EDGES[:-1] ** 2)
+
+
+def annulus_mean(r_lo, r_hi, t):
+    """Eq. 2's diffuse term (l = v = 1) averaged over the annulus r_lo..r_hi at time t."""
+    r = np.linspace(r_lo, r_hi, 401)[1:]
+    e = rte.energy_density(r, t, 1.0, 1.0)
+    return np.trapezoid(e * 2 * math.pi * r, r) / (math.pi * (r_hi ** 2 - r_lo ** 2))
+
+
+def test_conversion_off_is_the_scalar_solution():
+    model = mc.Elastic(vp=1.0, vs=1 / math.sqrt(3), lp=1.0, ls=1.0, p_ps=0.0, source_s=0.0)
+    t = np.array([3.0, 6.0, 12.0])
+    d = mc.simulate(model, t, EDGES, n_particles=100_000, seed=1)
+    assert not d.s.any()
+    for j, tt in enumerate(t):
+        for i in (1, 4, 8, 16):
+            want = annulus_mean(EDGES[i], EDGES[i + 1], tt)
+            if want > 0:
+                counts = d.p[i, j] * d.n * AREA[i]
+                assert d.p[i, j] == pytest.approx(want, rel=4 / math.sqrt(counts) + 0.01), (i, tt)
+
+
+@pytest.mark.parametrize("source_s", [0.0, 1.0])
+def test_energy_conserved_and_equipartition_reached(source_s):
+    model = mc.Elastic(vp=1.0, vs=1 / math.sqrt(3), lp=1.0, ls=1.0, p_ps=0.3, source_s=source_s)
+    t = np.array([10.0, 25.0])
+    edges = np.linspace(0.0, 30.0, 61)
+    d = mc.simulate(model, t, edges, n_particles=30_000, seed=2)
+    area = math.pi * (edges[1:] ** 2 - edges[:-1] ** 2)
+    e_p, e_s = (d.p * area[:, None]).sum(0), (d.s * area[:, None]).sum(0)
+    unscattered = (1 - source_s) * math.exp(-t[-1]) + source_s * math.exp(-t[-1] / math.sqrt(3))
+    assert e_p[-1] + e_s[-1] + unscattered == pytest.approx(1.0, abs=2e-3)
+    assert e_s[-1] / e_p[-1] == pytest.approx(model.k2, rel=0.05)          # 3, from either side
+
+
+def test_detailed_balance_and_parameter_checks():
+    model = mc.Elastic(vp=2.0, vs=1.0, lp=1.0, ls=2.0, p_ps=0.4)
+    assert model.p_sp == pytest.approx(0.4 * 2.0 / 2.0)                    # p_PS (l_S / l_P) / K
+    assert model.s_fraction == pytest.approx(0.8)                          # K^2 / (1 + K^2)
+    with pytest.raises(ValueError, match="detailed balance"):
+        mc.Elastic(vp=1.0, vs=0.9, lp=1.0, ls=5.0, p_ps=0.9).check()
+    w_p, w_s = mc.coherent_weight(model, 1.0)
+    assert w_p == pytest.approx(math.exp(-1) * 0.2 / (2 * math.pi * 2.0))
