@@ -33,7 +33,7 @@ from taichigran.analysis import envelope as env
 from taichigran.analysis import rte
 from taichigran.errors import UserError
 from taichigran.io.atomic import save_text
-from taichigran.io.runfolder import load_fit, load_frames, load_npz
+from taichigran.io.runfolder import load_fit, load_frames, load_summary, load_traces
 from taichigran.viz.movie import scale_samples
 from taichigran.viz.raster import BACKGROUND, FIELDS, ColourScale, Raster, field_values, frame_extent
 
@@ -139,14 +139,6 @@ def _names(summary, groups) -> list[str]:
     return out
 
 
-def _summary(run_dir) -> dict:
-    try:
-        s = json.loads((Path(run_dir) / "summary.json").read_text())
-    except (OSError, ValueError):
-        return {}
-    return s if isinstance(s, dict) else {}
-
-
 def _frequency(traces, summary):
     f = traces.get("frequency")
     if f is None:
@@ -159,11 +151,10 @@ def _mass(summary):
     return float(m) if isinstance(m, (int, float)) and m > 0 else None
 
 
-def trace_data(run_dir, summary, raster) -> dict | None:
-    """Receiver traces and envelopes for the plots (None without traces.npz)."""
-    if not (Path(run_dir) / "traces.npz").is_file():
+def trace_data(tr, summary, raster) -> dict | None:
+    """Receiver traces ``tr`` (traces.npz) and their envelopes for the plots (None without traces)."""
+    if tr is None:
         return None
-    tr = load_npz(Path(run_dir) / "traces.npz", ("t", "velocity"))
     t, vel = np.asarray(tr["t"], float), np.asarray(tr["velocity"], float)
     n_rec, nt = vel.shape[:2]
     dt = float(np.mean(np.diff(t))) if nt > 1 else 1.0
@@ -171,9 +162,8 @@ def trace_data(run_dir, summary, raster) -> dict | None:
     n_smooth = env.smoothing_window(1.0, frequency, dt) if frequency else 1
     energy = env.moving_average(env.kinetic_energy(vel, mass), n_smooth)
     step = max(1, math.ceil(nt / MAX_TRACE_SAMPLES))
-    groups = np.asarray(tr.get("receiver_group", np.arange(n_rec))).astype(int)
-    xy = np.asarray(tr.get("receiver_grain_xy", tr.get("receiver_xy", np.full((n_rec, 2), np.nan))), float)
-    col, row = raster.to_pixel(xy)
+    groups = np.asarray(tr["receiver_group"]).astype(int)
+    col, row = raster.to_pixel(np.asarray(tr["receiver_grain_xy"], float))
     real = np.asarray(tr.get("realisation", np.zeros(n_rec)), int)
     return {"t": _f32_b64(t[::step]), "nt": len(t[::step]), "n": n_rec, "step": step,
             "velocity": _f32_b64(vel[:, ::step]), "envelope": _f32_b64(np.nan_to_num(energy[:, ::step])),
@@ -206,8 +196,8 @@ def _geometry(tr, summary, idx) -> dict:
     from the box corner and the box (width, height) (m) for the images."""
     box = summary.get("box") or [0.0, 0.0, 1.0, 1.0]
     origin = np.asarray(box[:2], float)
-    rec_xy = np.asarray(tr.get("receiver_grain_xy", tr.get("receiver_xy")), float)
-    return {"distances": np.asarray(tr["receiver_distance"], float)[idx], "receivers": rec_xy[idx] - origin,
+    return {"distances": np.asarray(tr["receiver_distance"], float)[idx],
+            "receivers": np.asarray(tr["receiver_grain_xy"], float)[idx] - origin,
             "source": np.asarray(tr["source_xy"], float) - origin, "box": (box[2] - box[0], box[3] - box[1])}
 
 
@@ -223,14 +213,13 @@ def _model_entry(name, f, entry, t, step, geometry) -> dict:
             "curve": _f32_b64(curve) if curve is not None else None}
 
 
-def fit_data(run_dir, summary) -> dict | None:
+def fit_data(run_dir, tr, summary) -> dict | None:
     """The fit of fit.json drawn over the data: per group the smoothed group envelope the fit saw (the
     envelope kind, band-pass and smoothing of fit.json) and each model's curve over its window, with l,
     its interval and the flags (None without fit.json)."""
-    if not (Path(run_dir) / "fit.json").is_file():
+    if tr is None or not (Path(run_dir) / "fit.json").is_file():
         return None
     fit = load_fit(run_dir)
-    tr = load_npz(Path(run_dir) / "traces.npz", ("t", "velocity", "receiver_group", "receiver_distance"))
     t = np.asarray(tr["t"], float)
     dt = float(np.mean(np.diff(t)))
     band = fit.get("bandpass")
@@ -262,7 +251,8 @@ def build_page(run_dir, *, size=512, budget=DEFAULT_BUDGET, fields=VIEW_FIELDS, 
     """The viewer page of ``run_dir`` as a string, and what it holds (frames, fields, notes, bytes)."""
     run_dir = Path(run_dir)
     frames = load_frames(run_dir)
-    summary = _summary(run_dir)
+    summary = load_summary(run_dir) if (run_dir / "summary.json").is_file() else {}
+    tr = load_traces(run_dir) if (run_dir / "traces.npz").is_file() else None
     raster = Raster(frames["xy"], frames["radius"], frame_extent(frames["xy"], frames["radius"], frames["box"]),
                     size)
     src = raster.to_pixel(frames["xy"][int(frames["source_id"])])
@@ -270,7 +260,7 @@ def build_page(run_dir, *, size=512, budget=DEFAULT_BUDGET, fields=VIEW_FIELDS, 
             "width": raster.shape[1], "height": raster.shape[0], "grains": raster.n, "background": BACKGROUND,
             "extent_mm": [1e3 * x for x in raster.extent], "px_per_mm": raster.px_per_m * 1e-3,
             "pixels": pixel_map(raster), "source_pixel": [round(float(src[0]), 2), round(float(src[1]), 2)],
-            "traces": trace_data(run_dir, summary, raster), "fit": fit_data(run_dir, summary)}
+            "traces": trace_data(tr, summary, raster), "fit": fit_data(run_dir, tr, summary)}
     fixed = len(_page({**data, "fields": [], "t": [], "frames": [], "notes": []}).encode())
     if fixed >= budget:
         raise UserError(f"{run_dir}: the page without frames already takes {fixed / 1e6:.2f} MB, over the "
