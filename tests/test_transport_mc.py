@@ -54,3 +54,17 @@ def test_detailed_balance_and_parameter_checks():
         mc.Elastic(vp=1.0, vs=0.9, lp=1.0, ls=5.0, p_ps=0.9).check()
     w_p, w_s = mc.coherent_weight(model, 1.0)
     assert w_p == pytest.approx(math.exp(-1) * 0.2 / (2 * math.pi * 2.0))
+
+
+def test_tabulated_green_function_is_eq2_without_conversion():
+    """The dimensionless table, scaled to l = 0.7 mm, v = 958 m/s, against Eq. 2's closed-form
+    cumulative energy: at 3 mm (r / l = 4) within 2 % from 1.3 times the front time on, at 7 mm
+    (r / l = 10) within 8 % from 1.5 times (few particles come that far that early)."""
+    green = mc.ElasticGreen(k=math.sqrt(3), p_ps=0.0, source_s=0.0, n_particles=60_000, tau_max=150.0)
+    l, v = 0.7e-3, 958.0
+    for r, start, tol in ((3e-3, 1.3, 0.02), (7e-3, 1.5, 0.08)):
+        t = r / v * np.array([start, 2.0, 3.0, 6.0])
+        assert green.cumulative(r, t, l, v) == pytest.approx(rte.cumulative_energy(r, t, l, v), rel=tol), r
+    assert green.cumulative(7e-3, 0.5 * 7e-3 / v, l, v) == 0.0
+    with pytest.raises(ValueError, match="outside the elastic table"):
+        green.cumulative(7e-3, 1e-3, l, v)

@@ -162,3 +162,62 @@ def _count(counts, t, r_edges, t0, t1, x, y, vx, vy, mode) -> None:
     n_r, n_t = counts.shape[1:]
     flat = (mode[flight][ok] * n_r + ring[ok]) * n_t + k[ok]
     counts += np.bincount(flat, minlength=counts.size).reshape(counts.shape)
+
+
+# --------------------------------------------------------------------------------------------------
+# The Green's function for the fit: tabulated once in dimensionless form, then interpolated
+
+
+RHO = (0.05, 60.0, 144)         # r / l_P: log-spaced annuli of 5 % (first, last edge, count)
+TAU = (0.02, 600.0, 160)        # v_P t / l_P: log-spaced observation times (first, last, count)
+
+
+class ElasticGreen:
+    """int_0^t (E_P + E_S)(r, t') dt' (s/m^2) of the elastic RTE for a unit source, for any l_P and
+    v_P, from one Monte Carlo table in rho = r / l_P, tau = v_P t / l_P (velocity ratio K, conversion
+    p_PS, l_S / l_P and the source's S fraction fixed): the dimensional cumulative energy is
+    C(rho, tau) / (l_P v_P). The scattered part is interpolated bilinearly in (ln rho, ln tau) inside
+    the table (rho in 0.05-60, tau <= 600; outside it raises); the coherent P and S arrivals are exact.
+    `cumulative` has the signature of `rte.cumulative_energy`, so the fit can use either. Accuracy
+    (conversion off, against Eq. 2, 60 000 particles): 0.5 % at r / l = 4 from 1.3 times the front
+    time on, 5 % at r / l = 10 from 1.5 times; near the front at r / l > 10 the scattered energy is
+    too rare for the particles (tens of %): the table is for r / l up to about 10."""
+
+    def __init__(self, k, p_ps=0.0, ls_ratio=1.0, source_s=None, n_particles=200_000, seed=0, tau_max=TAU[1]):
+        self.model = Elastic(vp=1.0, vs=1.0 / k, lp=1.0, ls=ls_ratio, p_ps=p_ps, source_s=source_s)
+        edges = np.geomspace(RHO[0], RHO[1], RHO[2] + 1)
+        tau = np.geomspace(TAU[0], tau_max, TAU[2])
+        d = simulate(self.model, tau, edges, n_particles, seed)
+        e = d.total()
+        cum = np.concatenate([np.zeros((e.shape[0], 1)),
+                              np.cumsum(0.5 * (e[:, 1:] + e[:, :-1]) * np.diff(tau), axis=1)], axis=1)
+        cum += e[:, :1] * tau[0]            # the first step, from tau = 0 (nothing scattered before it)
+        self.log_rho = np.log(d.r)
+        self.log_tau = np.log(tau)
+        self.table = cum                    # [n_rho, n_tau], dimensionless
+
+    def scattered(self, rho, tau):
+        """Dimensionless cumulative scattered energy C(rho, tau) (arrays broadcast)."""
+        lr, lt = np.broadcast_arrays(np.log(np.asarray(rho, float)),
+                                     np.log(np.maximum(np.asarray(tau, float), 1e-300)))
+        if np.any(lr < self.log_rho[0]) or np.any(lr > self.log_rho[-1]) or np.any(lt > self.log_tau[-1]):
+            raise ValueError(f"r / l or v t / l outside the elastic table ({RHO[0]:g}-{RHO[1]:g}, "
+                             f"<= {math.exp(self.log_tau[-1]):.3g}): narrow the fit bounds or the window")
+        i = np.clip(np.searchsorted(self.log_rho, lr) - 1, 0, len(self.log_rho) - 2)
+        j = np.clip(np.searchsorted(self.log_tau, lt) - 1, 0, len(self.log_tau) - 2)
+        a = (lr - self.log_rho[i]) / (self.log_rho[i + 1] - self.log_rho[i])
+        b = np.clip((lt - self.log_tau[j]) / (self.log_tau[j + 1] - self.log_tau[j]), 0.0, 1.0)
+        c = self.table
+        out = ((1 - a) * ((1 - b) * c[i, j] + b * c[i, j + 1]) + a * ((1 - b) * c[i + 1, j] + b * c[i + 1, j + 1]))
+        return np.where(lt < self.log_tau[0], 0.0, out)
+
+    def cumulative(self, r, t, l, v, coherent=True):
+        """int_0^t E dt' (s/m^2) at distance r (m, > 0), time t (s), for l_P = l (m), v_P = v (m/s)."""
+        rho = np.asarray(r, float) / l
+        tau = v * np.asarray(t, float) / l
+        out = self.scattered(rho, tau) / (l * v)
+        if coherent:
+            w_p, w_s = coherent_weight(self.model, rho)          # dimensionless, per unit l v
+            k = self.model.vp / self.model.vs
+            out = out + (np.where(tau >= rho, w_p, 0.0) + np.where(tau >= k * rho, w_s, 0.0)) / (l * v)
+        return out
