@@ -24,6 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 
+SILENT = 1e-13                         # of its peak: the source's spectrum above its band is nothing
+
+
 def warped(omega_tilde, dt: float):
     """W(w~) = (2 / dt) sin(w~ dt / 2): the continuous frequency that the scheme computes at w~."""
     return 2 / dt * np.sin(np.asarray(omega_tilde) * dt / 2)
@@ -125,7 +128,9 @@ class TimeDispersion:
         w = 2 * np.pi * np.fft.rfftfreq(n_fft, self.dt)
         wt = unwarped(w, self.dt)
         taper = np.where(w < 2 / self.dt, band_taper(wt, self.dt, self.omega_max, self.taper_start), 0.0)
-        live = np.nonzero(taper > 0)[0]
+        source = abs(ricker_spectrum(w, self.frequency))
+        quiet = (source < SILENT * source.max()) & (w > 2 * np.pi * self.frequency)
+        live = np.nonzero((taper > 0) & ~quiet)[0]      # above the source's band the record holds nothing
         wt = wt[live]
         if velocity == "mean":
             spec = dtft(x, self.dt, wt) / np.cos(wt * self.dt / 2)
