@@ -19,7 +19,7 @@ from taichigran.errors import SimulationError, UserError
 from taichigran.io.runfolder import load_fit
 from taichigran.physics.absorber import DEFAULT_POWER
 from taichigran.pipeline import absorption, api, bench, inspect_packing, run_scene, sweep
-from taichigran.viz import figures, fit_plot, movie
+from taichigran.viz import figures, fit_plot, movie, viewer
 
 FIELDS = ("vmag", "vx", "vy", "umag", "ux", "uy")
 
@@ -129,8 +129,11 @@ def add_render(sub):
     p.add_argument("run_dir", metavar="RUN_DIR")
     p.add_argument("--field", choices=FIELDS, default="vmag",
                    help="vmag |v|, vx, vy (m/s); umag |u|, ux, uy (m); default vmag")
-    p.add_argument("--format", choices=movie.FORMATS, default="gif",
-                   help="movie format (png: animated PNG; mp4 needs imageio-ffmpeg); default gif")
+    p.add_argument("--format", choices=(*movie.FORMATS, "html"), default="gif",
+                   help="movie format (png: animated PNG; mp4 needs imageio-ffmpeg; html: viewer.html, "
+                   "the self-contained viewer page, docs/viewer.md); default gif")
+    p.add_argument("--budget", type=float, default=viewer.DEFAULT_BUDGET / 1e6,
+                   help="html: largest page in MB (default 4); every k-th frame and fewer fields above it")
     p.add_argument("--fps", type=float, default=20, help="movie frames per second (default 20)")
     p.add_argument("--size", type=int, default=512,
                    help="longer side of the wavefield image in px (default 512)")
@@ -148,6 +151,10 @@ def add_render(sub):
 
 
 def render_verb(args) -> int:
+    if args.format == "html":
+        print(viewer.write_viewer(args.run_dir, size=args.size, fps=args.fps, budget=int(args.budget * 1e6),
+                                  progress=not args.quiet))
+        return 0
     paths = movie.render_run(args.run_dir, field=args.field, fmt=args.format, fps=args.fps,
                              size=args.size, vtk=args.vtk, progress=not args.quiet, scale=args.scale,
                              vmax=args.vmax, cmap=args.cmap, snapshot_times=args.times,

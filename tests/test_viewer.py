@@ -175,6 +175,37 @@ def test_write_viewer_and_render_verb(run, tmp_path, capsys):
     assert out.stat().st_size < viewer.DEFAULT_BUDGET and "viewer:" in capsys.readouterr().err
     with pytest.raises(UserError, match="frames.npz"):
         viewer.build_page(tmp_path)
+    folder = tmp_path / "run"
+    shutil.copytree(run, folder)
+    assert cli.main(["render", str(folder), "--format", "html", "--size", "128", "--budget", "0.3", "--quiet"]) == 0
+    page = (folder / "viewer.html").read_text()
+    assert len(page.encode()) <= 0.3e6 and page_data(page)["width"] == 128
+    assert cli.main(["render", str(folder), "--format", "html", "--budget", "0.01"]) == 2
+    assert "budget" in capsys.readouterr().err
+
+
+SCENE = """name = "tiny"
+[packing]
+width = 8.0e-3
+height = 6.0e-3
+[source]
+position = [4.0e-3, 3.0e-3]
+[[receivers]]
+position = [6.0e-3, 3.0e-3]
+[run]
+duration = 8e-6
+arch = "cpu"
+[output]
+frame_interval = 1e-6
+"""
+
+
+def test_scene_writes_the_viewer_beside_the_movie(tmp_path):
+    (tmp_path / "tiny.toml").write_text(SCENE)
+    assert cli.main(["scene", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    assert (tmp_path / "run" / "movie_vmag.gif").is_file()
+    data = page_data((tmp_path / "run" / "viewer.html").read_text())
+    assert data["title"] == "tiny" and len(data["t"]) == len(np.load(tmp_path / "run" / "frames.npz")["t"])
 
 
 # -- the page in headless Chromium --------------------------------------------------------------------

@@ -41,6 +41,7 @@ from taichigran.version import __version__
 from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.live import LiveView
 from taichigran.viz.movie import render_run
+from taichigran.viz.viewer import write_scene_viewer
 
 # Below this many grains a second thread costs more (waking it) than it saves (docs/benchmarks.md,
 # 'Kernel launch cost').
@@ -80,6 +81,7 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     if render:
         t0 = time.perf_counter()
         render_run(out, progress=progress)
+        write_scene_viewer(out, progress=progress)   # viewer.html (docs/viewer.md)
         wall["render"] = time.perf_counter() - t0
     save_json(out / "summary.json", summary)
     return summary

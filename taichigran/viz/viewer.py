@@ -293,3 +293,13 @@ def write_viewer(run_dir, *, out=None, size=512, budget=DEFAULT_BUDGET, fields=V
         print(f"viewer: {path} ({info['bytes'] / 1e6:.2f} MB, {info['frames']} frames, "
               f"{len(info['fields'])} fields{left}; {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     return path
+
+
+def write_scene_viewer(run_dir, *, progress=True) -> Path | None:
+    """viewer.html beside a scene run's movie, within the default budget; a run whose page cannot fit
+    (its traces alone over the budget) says so in one line and goes on without it."""
+    try:
+        return write_viewer(run_dir, progress=progress)
+    except UserError as err:
+        print(f"viewer: not written ({err}); try render RUN_DIR --format html --budget MB", file=sys.stderr)
+        return None
