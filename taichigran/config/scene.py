@@ -189,7 +189,7 @@ TOP_KEYS = ("name", "material", "packing", "boundary", "source", "receivers", "r
 def parse(raw: dict, where: str = "<scene>") -> Scene:
     """Validate the scene `raw` (as read from the file `where`) table by table, filling every default."""
     top = Table(raw, where, "", TOP_KEYS)
-    name = top.string("name", Path(where).stem)
+    name = scene_name(top.string("name", Path(where).stem), where)
     material = _material(raw, where)
     packing = _packing(raw, where, material)
     boundary = _boundary(raw, where, packing)
@@ -206,6 +206,17 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
             raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
     return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
                  receivers=receivers, run=run, output=output, fit=fit, path=where)
+
+
+def scene_name(name: str, where: str) -> str:
+    """The scene's name, the folder name of its run (runs/<name>): a name, never a path. Separators,
+    '..', '.' and a leading '.' (hidden folders, and the staging folders of a run being written) are
+    refused."""
+    if any(c in name for c in "/\\\0") or name.startswith("."):
+        raise UserError(f"{where}: name: {name!r} names the run folder (runs/<name>), not a path: no "
+                        "'/' or '\\', no '..' and no leading '.'; give a plain name (and --out DIR for "
+                        "another place)")
+    return name
 
 
 def _table(raw: dict, where: str, name: str, cls) -> Table:
