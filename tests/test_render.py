@@ -306,3 +306,28 @@ def test_live_view_on_a_virtual_display(tmp_path):
     out = subprocess.run(["xvfb-run", "-a", sys.executable, str(script), str(Path(__file__).parent)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "live ok" in out.stdout, out.stderr[-2000:]
+
+
+def test_size_beyond_the_rasteriser_is_refused(tmp_path):
+    """--size 100000 segfaulted in the Taichi kernel (int32 pixel indices); now one line with the limit.
+    Run in a child with 3 GB of address space: the old code died allocating its pixel map."""
+    import resource
+    import subprocess
+    import sys
+
+    from taichigran.viz.raster import MAX_SIZE
+
+    run, _ = make_run(tmp_path / "r", nf=2)
+    before = sorted(p.name for p in run.iterdir())
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+
+    out = subprocess.run([sys.executable, "-m", "taichigran", "render", str(run), "--size", "100000",
+                          "--quiet"], capture_output=True, text=True, timeout=120, preexec_fn=limit)
+    err = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(err) == 1, out.stderr[-2000:]
+    assert "--size 100000" in err[0] and str(MAX_SIZE) in err[0]
+    assert sorted(p.name for p in run.iterdir()) == before
+    with pytest.raises(UserError, match=str(MAX_SIZE)):
+        Raster(*lattice()[:2], size=MAX_SIZE + 1)

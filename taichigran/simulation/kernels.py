@@ -5,7 +5,8 @@ One fused pass per step does, for every grain i at once (docs/model.md, 'Time in
 'Semi-implicit damping', 'Energy, exactly'):
     F_i   = sum_s Kn s_is n_is [+ Ks slip_is t_is] - k_w u_i [+ F_src(t_n) at the source grain]
             s_is = n_is . (u_j - u_i) (bonded), or min(s_is, overlap_is) (contact law: a contact
-            stretched past its rest overlap carries no force); slip = t.(u_j - u_i) - R_i th_i - R_j th_j
+            stretched past its rest overlap carries no force); slip = t.(u_j - u_i) - R_i th_i - R_j th_j;
+            walls: -k_w u_i (bonded), or contacts too: Kn min(-n_e.u_i, overlap_e) n_e per touched edge e
     v_{n+1/2} = ((1 - a_i) v_{n-1/2} + dt/m_i F_i) / (1 + a_i),   a_i = c_i dt / 2 m_i
     u_{n+1}   = u_n + dt v_{n+1/2}        (and w, theta likewise with the torque, when Ks > 0)
     source_work += dt v_mid . F_src,  absorbed += dt c_i v_mid^2,  trace[r, n] = v_mid
@@ -37,6 +38,7 @@ from taichigran.simulation.state import (
 )
 
 LATTICE_NORMALS = tuple((math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)) for s in range(6))
+WALL_NORMALS = ((-1.0, 0.0), (0.0, -1.0), (1.0, 0.0), (0.0, 1.0))   # grain to edge: left ... top
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,7 +84,8 @@ class ModelFields:
     """The Model's arrays as fields in the run's precision, with the per-grain factors of the step:
     neighbour [N, S] i32 (empty slots point to the grain itself, normal 0 there), normal [N, S] vec2
     (unless compiled in), mass [N] kg, h_m = dt/m [N] s/kg (unless uniform), overlap [N, S] m (contact
-    law), radius [N] m, h_i = dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls),
+    law), radius [N] m, h_i = dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
+    with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
     receiver_slot [N] (row of the trace, -1: none). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
@@ -104,6 +107,9 @@ class ModelFields:
             self.inertia = _upload(model.inertia, real)
         if scheme.walls:
             self.wall_k = _upload(model.wall_k, real, vector=True)
+            if scheme.contact_law:
+                self.wall_edge_k = _upload4(model.wall_edge_k, real)
+                self.wall_overlap = _upload4(model.wall_overlap, real)
         if scheme.damped:
             self.damping = _upload(model.damping, real, vector=True)
             self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, vector=True)
@@ -114,6 +120,13 @@ class ModelFields:
         slot = np.full(n, -1, np.int32)
         slot[self.receiver_grains] = np.arange(len(self.receiver_grains), dtype=np.int32)
         self.receiver_slot = _upload(slot, ti.i32)
+
+
+def _upload4(array: np.ndarray, dtype):
+    """A field of 4-vectors holding `array` [N, 4] (per box edge)."""
+    f = ti.Vector.field(4, dtype, shape=array.shape[0])
+    f.from_numpy(array.astype(np.float32 if dtype == ti.f32 else np.float64))
+    return f
 
 
 def _upload(array: np.ndarray, dtype, *, vector: bool = False):
@@ -152,7 +165,8 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
             if stretch > model.overlap[i, s]:
                 stretch = model.overlap[i, s]
                 if ti.static(count_open):
-                    ti.atomic_add(record.tally[OPEN_CONTACT_STEPS], 1.0)
+                    if j > i:                  # each contact once (it sits in both grains' tables)
+                        ti.atomic_add(record.tally[OPEN_CONTACT_STEPS], 1.0)
         f += sc.k_n * stretch * n0
         if ti.static(sc.rotation):
             if j != i:                         # an empty slot has no tangential spring
@@ -160,8 +174,17 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
                 slip = t0.dot(du) - model.radius[i] * state.theta[b, i] - model.radius[j] * state.theta[b, j]
                 f += sc.k_s * slip * t0
                 tau += model.radius[i] * sc.k_s * slip
-    if ti.static(sc.walls):
+    if ti.static(sc.walls and not sc.contact_law):
         f -= model.wall_k[i] * ui
+    if ti.static(sc.walls and sc.contact_law):     # walls are contacts: they push, never pull
+        for e in ti.static(range(4)):
+            nw = ti.Vector(WALL_NORMALS[e], dt=sc.real)
+            k, gap = model.wall_edge_k[i][e], -nw.dot(ui)            # gap: stretch away from the wall
+            if k > 0 and gap > model.wall_overlap[i][e]:
+                gap = model.wall_overlap[i][e]
+                if ti.static(count_open):
+                    ti.atomic_add(record.tally[OPEN_CONTACT_STEPS], 1.0)
+            f += k * gap * nw
     return f, tau
 
 

@@ -5,6 +5,9 @@ Built from a scene and its packing (`build_model`: the contact table, then the b
 Per grain i (N grains): `mass` [N] (kg), `inertia` [N] (kg m^2, disks: m R^2 / 2), `radius` [N] (m),
 `wall_k` [N, 2] (N/m, stiffness of the rigid walls a grain touches, along x and y), `damping` [N, 2]
 (kg/s, boundary dashpots along x and y), `boundary` [N] (0 interior, 1 absorbing, 2 rigid wall).
+Per grain and box edge (left, bottom, right, top): `wall_edge_k` [N, 4] (N/m, the wall contact's
+stiffness, 0 where the grain does not touch that edge) and `wall_overlap` [N, 4] (m, the wall contact's
+working-point overlap, contact law only: the one that balances the grain's rest preload, `wall_preload`).
 Per contact slot (i, s), S slots per grain, padded with -1: `neighbour` [N, S], `normal` [N, S, 2]
 (unit vector from i to the neighbour at rest), `overlap` [N, S] (m, rest overlap, contact law only).
 Each contact appears twice, once from each side: forces are gathered per grain, without atomics.
@@ -46,8 +49,14 @@ class Model:
     grains_per_realisation: int = 0
     lattice: bool = False               # slot s = lattice direction s x 60 degrees (normals known)
     offsets: np.ndarray = None          # [R, 2] m, where each realisation was moved to (0 for r = 0)
+    wall_edge_k: np.ndarray = None      # [N, 4] N/m, wall contact per edge (left, bottom, right, top)
+    wall_overlap: np.ndarray = None     # [N, 4] m, its working-point overlap (contact law)
 
     def __post_init__(self):
+        if self.wall_edge_k is None:
+            self.wall_edge_k = np.zeros((self.n, 4))
+        if self.wall_overlap is None:
+            self.wall_overlap = np.zeros((self.n, 4))
         if self.source_ids is None:
             self.source_ids = np.array([self.source_id], np.int64)
         if self.realisation is None:
@@ -144,6 +153,7 @@ def merge(models: list) -> Model:
                  neighbour=neighbour, normal=np.concatenate([pad(m.normal, 0.0) for m in models]),
                  overlap=np.concatenate([pad(m.overlap, 0.0) for m in models]),
                  wall_k=cat("wall_k"), damping=cat("damping"), boundary=cat("boundary"),
+                 wall_edge_k=cat("wall_edge_k"), wall_overlap=cat("wall_overlap"),
                  k_n=first.k_n, k_s=first.k_s, contact_law=first.contact_law,
                  source_id=first.source_id,
                  receiver_ids=np.concatenate([m.receiver_ids + o for m, o in zip(models, offsets)]),
@@ -190,14 +200,33 @@ def build_model(scene, packing: Packing) -> Model:
     mass = mat.density * np.pi * radius ** 2 * mat.thickness
     initial = mat.initial_overlap if mat.contact_law == "contact" else 0.0
     neighbour, normal, overlap, lattice = contact_table(packing, initial)
-    wall_k, damping, boundary, c_n = _boundary(scene, packing, mass, lattice, layer_ext)
+    wall_edge_k, damping, boundary, c_n = _boundary(scene, packing, mass, lattice, layer_ext)
+    wall_overlap = np.zeros_like(wall_edge_k)
+    if mat.contact_law == "contact":
+        wall_overlap = np.where(wall_edge_k > 0, wall_preload(normal, overlap), 0.0)
     source_id = packing.nearest(scene.source.position)
     receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)
     return Model(packing=packing, mass=mass, inertia=0.5 * mass * radius ** 2, radius=radius,
-                 neighbour=neighbour, normal=normal, overlap=overlap, wall_k=wall_k, damping=damping,
+                 neighbour=neighbour, normal=normal, overlap=overlap,
+                 wall_k=wall_edge_k[:, :2] + wall_edge_k[:, 2:], damping=damping,
                  boundary=boundary, k_n=mat.normal_stiffness, k_s=mat.shear_stiffness,
                  contact_law=mat.contact_law, source_id=source_id, receiver_ids=receiver_ids,
-                 dashpot_coefficient=c_n, lattice=lattice)
+                 dashpot_coefficient=c_n, lattice=lattice, wall_edge_k=wall_edge_k,
+                 wall_overlap=wall_overlap)
+
+
+WALL_NORMALS = np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]])   # grain to left ... top
+
+
+def wall_preload(normal: np.ndarray, overlap: np.ndarray) -> np.ndarray:
+    """[N, 4] the wall overlap (m) that balances each grain's rest preload against each box edge:
+    its contacts push it with Kn sum_s overlap_s (-n_s) (N), the wall of edge e pushes back with
+    Kn delta_e (-n_e), so delta_e = max(0, -sum_s overlap_s n_s . n_e), n_e the edge's normal from the
+    grain (`WALL_NORMALS`). A lattice grain on the bottom wall: sqrt(3) x the contacts' overlap, on
+    the left wall 2 x; a relaxed packing: its wall overlap. Walls are frictionless: only the normal
+    part is balanced."""
+    push = -np.einsum("ns,nsk->nk", overlap, normal)               # [N, 2] m, preload per Kn
+    return np.maximum(push @ WALL_NORMALS.T, 0.0)
 
 
 def contact_table(packing: Packing, initial_overlap: float = 0.0):
@@ -232,21 +261,21 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
 
 
 def _boundary(scene, packing: Packing, mass: np.ndarray, lattice: bool, layer_ext):
-    """wall_k [N, 2] (N/m), damping [N, 2] (kg/s), boundary [N] (0 interior, 1 absorbing, 2 rigid
-    wall) and the normal dashpot coefficient c_n (kg/s, 0 if none) of the scene's boundary kind
-    (docs/model.md, 'Rigid boundary', 'Absorbing boundary')."""
+    """wall_edge_k [N, 4] (N/m, per edge: left, bottom, right, top), damping [N, 2] (kg/s), boundary
+    [N] (0 interior, 1 absorbing, 2 rigid wall) and the normal dashpot coefficient c_n (kg/s, 0 if
+    none) of the scene's boundary kind (docs/model.md, 'Rigid boundary', 'Absorbing boundary')."""
     mat, n, radius = scene.material, packing.n, packing.radius
     gaps = packing.edge_gaps()             # to the left, bottom, right, top edges of the box
-    wall_k = np.zeros((n, 2))
+    wall_k = np.zeros((n, 4))              # per edge
     damping = np.zeros((n, 2))
     boundary = np.zeros(n, np.int8)
     axis_of_edge = (0, 1, 0, 1)            # the normal of the left/right edges is x, of bottom/top y
     c_n = 0.0
     kind = scene.boundary.kind
     if kind == "rigid":                    # walls: grain-wall springs Kn on the grains touching them
-        for e, ax in enumerate(axis_of_edge):
+        for e in range(4):
             touch = gaps[:, e] <= CONTACT_TOLERANCE * radius
-            wall_k[touch, ax] += mat.normal_stiffness
+            wall_k[touch, e] = mat.normal_stiffness
             boundary[touch] = 2
     elif kind == "absorbing":              # Eq. 11 dashpots on the outermost grains of every row/column
         m0 = float(np.median(mass))

@@ -41,6 +41,7 @@ INK = 252                # text and tick marks
 BACKGROUND_RGB = (150, 150, 150)
 STRIP_RGB = (255, 255, 255)
 INK_RGB = (0, 0, 0)
+MAX_SIZE = 16384         # px, longest image side: 2.7e8 pixels, far inside int32 indices and GIF's 65535
 
 
 _KERNELS = {}
@@ -89,6 +90,17 @@ def frame_extent(xy, radius, box=None):
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
+def check_size(size) -> int:
+    """The longer image side in px, 16 .. MAX_SIZE, else a one-line UserError with the limits."""
+    size = int(size)
+    if size < 16:
+        raise UserError(f"--size {size}: too small (16 px at least)")
+    if size > MAX_SIZE:
+        raise UserError(f"--size {size}: larger than the rasteriser draws, at most {MAX_SIZE} px (the "
+                        "longer side: its pixel indices are int32 and a GIF side stops at 65535 px)")
+    return size
+
+
 class Raster:
     """Which grain covers which pixel, for grains fixed at ``xy`` [N, 2] (m) with ``radius`` [N] (m).
 
@@ -103,9 +115,7 @@ class Raster:
         if xy.ndim != 2 or xy.shape[1] != 2 or radius.shape != (len(xy),) or len(xy) == 0:
             raise UserError(f"grain arrays have shapes xy {xy.shape}, radius {radius.shape}; "
                             "need xy [N, 2] and radius [N] with N > 0")
-        size = int(size)
-        if size < 16:
-            raise UserError(f"image size {size} px is too small (16 px at least)")
+        size = check_size(size)
         self.n = len(xy)
         self.extent = tuple(extent) if extent is not None else frame_extent(xy, radius)
         x0, y0, x1, y1 = self.extent
