@@ -8,9 +8,11 @@ import pytest
 from conftest import make_scene
 
 from taichigran.analysis.modal import modal_traces, modes, ricker_response
+from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.physics import time_dispersion as td
 from taichigran.physics.wavelet import ricker
+from taichigran.pipeline.run_scene import run_scene, simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import integrate
 
@@ -132,3 +134,33 @@ def test_what_limits_it_is_the_source_above_two_over_dt():
     norm_above = np.sqrt(np.sum(abs(above) ** 2, axis=1) * (w[1] - w[0]) / np.pi)
     norm_exact = np.linalg.norm(exact, axis=1) * math.sqrt(dt)
     assert np.allclose(rel(corrected, exact), norm_above / norm_exact, rtol=0.3)
+
+
+def test_scene_run_with_the_correction(tmp_path):
+    """`[run] time_dispersion = "correct"` end to end on the Taichi solver: corrected traces in
+    traces.npz (the stepped ones beside them), matching the modal solution at dt_safety 0.8; the
+    plain run at the same step is wrong by order one."""
+    receivers = [{"position": [6e-3 + k * D, 4e-3]} for k in (6, 8)]
+    runs = {}
+    for mode in ("none", "correct"):
+        scene = make_scene(receivers=receivers, run={"dt_safety": 0.8, "time_dispersion": mode})
+        out = tmp_path / mode
+        summary = run_scene(scene, out, render=False, fit=False, progress=False)
+        runs[mode] = (summary, np.load(out / "traces.npz"))
+    summary, traces = runs["correct"]
+    m = simulate(make_scene(receivers=receivers, run={"duration": 1e-6})).model
+    omega, shapes = modes(m.stiffness_matrix(), m.mass_vector())
+    dofs = np.stack([2 * m.receiver_ids, 2 * m.receiver_ids + 1], axis=1).ravel()
+    exact = modal_traces(omega, shapes, [2 * m.source_id], [1.0], dofs, traces["t"], F0, DELAY)
+    exact = exact.reshape(len(receivers), 2, -1).transpose(0, 2, 1)
+    assert summary["time_dispersion"]["mode"] == "correct" and summary["time_dispersion"]["not_exact"] == []
+    assert traces["velocity_raw"].shape[1] == summary["time_dispersion"]["steps_stepped"] > summary["steps"]
+    assert np.all(rel(traces["velocity"][..., 0], exact[..., 0]) < 1e-4)
+    assert np.all(rel(runs["none"][1]["velocity"][..., 0], exact[..., 0]) > 0.5)
+    assert runs["none"][0]["time_dispersion"] == {"mode": "none"} and "velocity_raw" not in runs["none"][1]
+
+
+def test_scene_key():
+    assert make_scene().run.time_dispersion in ("none", "correct")
+    with pytest.raises(UserError, match=r"\[run\] time_dispersion: must be one of correct, none"):
+        make_scene(run={"time_dispersion": "yes"})

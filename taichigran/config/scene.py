@@ -28,6 +28,7 @@ CONTACT_LAWS = ("bonded", "contact")
 WAVELETS = ("ricker",)
 PRECISIONS = ("f32", "f64")
 ARCHS = ("cpu", "gpu", "cuda", "vulkan")
+TIME_DISPERSION = ("correct", "none")
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ class Run:
     steps_per_launch: int = 8          # time steps fused into one kernel launch
     realisations: int = 1              # independent packings (seed, seed + 1, ...) run together
     time_step: float | None = None     # s; a fixed step instead of dt_safety x the critical step
+    time_dispersion: str = "none"      # correct: exact transforms around the run (docs/time_dispersion.md)
 
 
 @dataclass(frozen=True)
@@ -314,6 +316,7 @@ def _run(raw, where) -> Run:
         steps_per_launch=t.integer("steps_per_launch", d.steps_per_launch, minimum=1),
         realisations=t.integer("realisations", d.realisations, minimum=1),
         time_step=t.number("time_step", None, positive=True),
+        time_dispersion=t.choice("time_dispersion", d.time_dispersion, TIME_DISPERSION),
     )
     if run.steps_per_launch > 64:
         t.fail("steps_per_launch", f"must be <= 64 (compile time grows with it), got {run.steps_per_launch}")

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 SILENT = 1e-13                         # of its peak: the source's spectrum above its band is nothing
 
 
@@ -94,6 +93,12 @@ class TimeDispersion:
     taper_start: float = 0.5           # of the band w~(omega_max) .. pi / dt where the inverse taper starts
     tail_periods: float = 4.0          # source periods recorded past the kept steps, then tapered off
     pad: int = 8                       # zero-padding factor of the inverse transform
+
+    @classmethod
+    def of(cls, dt: float, omega_max: float, source) -> TimeDispersion:
+        """The transforms for a run of step dt (s) of a model of highest frequency omega_max (rad/s)
+        driven by a scene's Ricker `source` (its frequency and delay)."""
+        return cls(dt, omega_max, source.frequency, source.delay)
 
     @property
     def delay_steps(self) -> int:

@@ -34,6 +34,7 @@ from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
 from taichigran.io.runfolder import json_safe, write_arrays
 from taichigran.physics import lattice as theory
+from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
@@ -95,7 +96,9 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None,
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
                     arch=arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
-                    dt_critical=dt_crit, serial=arch == "cpu" and threads == 1)
+                    dt_critical=dt_crit, serial=arch == "cpu" and threads == 1,
+                    correction=TimeDispersion.of(dt, 2 / dt_crit, scene.source)
+                    if scene.run.time_dispersion == "correct" else None)
     result = propagate(solver, scene, model, dt, steps, progress=progress, show=show)
     refuse_unstable(scene, dt, dt_crit)
     summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
@@ -143,7 +146,7 @@ def check_source(scene, omega: float, dt: float, dt_crit: float) -> None:
     if scene.source.frequency > f_max:
         raise UserError(f"{scene.path}: [source] frequency: {scene.source.frequency:g} Hz is above the "
                         f"highest frequency the packing carries ({f_max:.4g} Hz): nothing would propagate")
-    if 1 / scene.source.frequency < 10 * dt <= 10 * dt_crit:
+    if scene.run.time_dispersion == "none" and 1 / scene.source.frequency < 10 * dt <= 10 * dt_crit:
         print(f"taichigran: warning: a source period is only {1 / scene.source.frequency / dt:.1f} time "
               f"steps; lower [run] dt_safety or time_step for a resolved wavelet", file=sys.stderr)
 
@@ -229,6 +232,7 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "dt": dt, "dt_critical": dt_crit,
         "dt_critical_lattice_theory": theory.critical_dt(mat.normal_stiffness, m0),
         "dt_safety": scene.run.dt_safety, "steps": steps, "duration_simulated": steps * dt,
+        "time_dispersion": _time_dispersion_summary(model, solver, result),
         "theory": theory_speeds,
         "measured": measured,
         "energy": energy_balance(result.energy),
@@ -237,6 +241,17 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "max_displacement_over_diameter": result.max_displacement / mat.diameter,
         "model_choices": _model_choices(scene, model, result),
     }
+
+
+def _time_dispersion_summary(model, solver, result) -> dict:
+    """What the correction did, and where it is not exact (docs/time_dispersion.md)."""
+    if solver.correction is None:
+        return {"mode": "none"}
+    inexact = {"dashpots or layer: the mid-step damping acts as c cos(w~ dt / 2)": model.damped,
+               "contacts opened: the contact law is not linear": result.opened_contact_steps > 0}
+    return {"mode": "correct", **dataclasses.asdict(solver.correction), "steps_stepped": solver.stepped,
+            "source_delay_steps": solver.correction.delay_steps,
+            "not_exact": [why for why, hit in inexact.items() if hit]}
 
 
 def lattice_theory(scene, m0: float, dt: float) -> dict:
@@ -363,7 +378,8 @@ def write_run_folder(out: Path, scene, packing, model, result) -> None:
                  receiver_ids=model.receiver_ids, receiver_group=np.tile(np.array(per, np.int64), reps),
                  receiver_distance=np.linalg.norm(rec_xy - packing.xy[src_of], axis=1),
                  realisation=rec_real, source_xy=packing.xy[model.source_id], source_id=model.source_id,
-                 frequency=scene.source.frequency)
+                 frequency=scene.source.frequency, **({} if result.raw_traces is None else {
+                     "velocity_raw": result.raw_traces, "t_raw": np.arange(result.raw_traces.shape[1]) * result.dt}))
     write_arrays(out, "energy.npz", **result.energy)
     if result.frames is not None:
         n0 = model.grains_per_realisation

@@ -10,14 +10,16 @@ One fused pass per step does, for every grain i at once (docs/model.md, 'Time in
     v_{n+1/2} = ((1 - a_i) v_{n-1/2} + dt/m_i F_i) / (1 + a_i),   a_i = c_i dt / 2 m_i
     u_{n+1}   = u_n + dt v_{n+1/2}        (and w, theta likewise with the torque, when Ks > 0)
     source_work += dt v_mid . F_src,  absorbed += dt c_i v_mid^2,  trace[r, n] = v_mid
-with v_mid = (v_{n-1/2} + v_{n+1/2}) / 2. Forces are gathered per grain (each contact listed from both
-sides), so the pass needs no atomics but for the tallies. Fusing force, update, dashpots, source and
-receivers into one pass was chosen after measuring: it moves the fewest bytes per grain-step
-(docs/benchmarks.md, 'Memory bandwidth').
+with v_mid = (v_{n-1/2} + v_{n+1/2}) / 2 and F_src(t_n) = amplitude r_n direction, r_n read from a
+per-step table (the Ricker, or its pre-warped form: docs/time_dispersion.md). Forces are gathered per
+grain (each contact listed from both sides), so the pass needs no atomics but for the tallies. Fusing
+force, update, dashpots, source and receivers into one pass was chosen after measuring: it moves the
+fewest bytes per grain-step (docs/benchmarks.md, 'Memory bandwidth').
 
 Passes: `fused_steps` (`count` steps per launch, parallel over grains), `serial_steps` (any number of
 steps in one single-threaded launch: small models, docs/benchmarks.md, 'Kernel launch cost'),
-`energy` (the staggered K and P after a step), `forces` (the contact forces alone, for tests).
+`energy` (the staggered K and P after a step), `forces` (the contact forces alone, for tests),
+`ricker_table` (the source table of the Ricker, once before the run).
 `taichigran.simulation.reference` is the same scheme in NumPy; the tests hold them equal to round-off.
 The argument objects are plain classes: `ti.data_oriented` would hook every attribute look-up, which
 Taichi makes several of per argument at each launch (tens of microseconds a launch).
@@ -87,7 +89,8 @@ class ModelFields:
     law), radius [N] m, h_i = dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
     with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
-    receiver_slot [N] (row of the trace, -1: none). Receivers sharing a grain share its trace:
+    receiver_slot [N] (row of the trace, -1: none), wavelet [steps] (the source's r_n, `upload_wavelet`).
+    Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 
     def __init__(self, model, scheme: Scheme):
@@ -120,6 +123,17 @@ class ModelFields:
         slot = np.full(n, -1, np.int32)
         slot[self.receiver_grains] = np.arange(len(self.receiver_grains), dtype=np.int32)
         self.receiver_slot = _upload(slot, ti.i32)
+        self.wavelet = None
+
+    def upload_wavelet(self, scheme: Scheme, steps: int, table: "np.ndarray | None" = None):
+        """wavelet [steps]: the source's r_n at each step (dimensionless; the force is r_n times
+        amplitude and direction): `table`, or the Ricker r(t_n - delay) computed in the run's
+        precision exactly as the pass computed it before the table existed."""
+        self.wavelet = ti.field(scheme.real, shape=max(steps, 1))
+        if table is None:
+            ricker_table(scheme, self)
+        else:
+            self.wavelet.from_numpy(np.asarray(table, np.float32 if scheme.real == ti.f32 else np.float64))
 
 
 def _upload4(array: np.ndarray, dtype):
@@ -197,10 +211,9 @@ def is_source(sc: ti.template(), model: ti.template(), i: ti.i32):
 
 
 @ti.func
-def ricker_force(sc: ti.template(), n: ti.i32):
-    """F_src(t_n) (N): a Ricker wavelet of the source frequency, delayed."""
-    x = math.pi * sc.frequency * (n * sc.dt - sc.delay)
-    r = (1.0 - 2.0 * x * x) * ti.exp(-x * x)
+def source_force(sc: ti.template(), model: ti.template(), n: ti.i32):
+    """F_src(t_n) (N): the source table's r_n times amplitude and direction."""
+    r = model.wavelet[n]
     return ti.Vector([sc.amp_x * r, sc.amp_y * r], dt=sc.real)
 
 
@@ -212,7 +225,7 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
     f, tau = contact_force(sc, model, state, record, b, i, True)
     fs = ti.Vector([0.0, 0.0], dt=sc.real)
     if is_source(sc, model, i):
-        fs = ricker_force(sc, n)
+        fs = source_force(sc, model, n)
         f += fs
     v_old = state.v[i]
     hm = ti.cast(sc.h_m0, sc.real)
@@ -262,6 +275,14 @@ def serial_steps(sc: ti.template(), model: ti.template(), state: ti.template(), 
     for k in range(count):
         for i in range(sc.n):
             step_grain(sc, model, state, record, n0 + k, i)
+
+
+@ti.kernel
+def ricker_table(sc: ti.template(), model: ti.template()):
+    """wavelet[n] = r(t_n - delay), the Ricker of the source frequency, delayed (run's precision)."""
+    for n in model.wavelet:
+        x = math.pi * sc.frequency * (n * sc.dt - sc.delay)
+        model.wavelet[n] = (1.0 - 2.0 * x * x) * ti.exp(-x * x)
 
 
 @ti.kernel

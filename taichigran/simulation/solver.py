@@ -38,15 +38,18 @@ class Result:
     opened_contact_steps: int = 0      # contact-law only: contact-steps spent open
     max_displacement: float = 0.0      # m, largest |u| seen at the energy samples
     threads: "int | None" = None
+    raw_traces: "np.ndarray | None" = None  # [n_receivers, stepped, 2] m/s as stepped, when corrected
 
 
 class Solver:
     """One model stepped from rest; `run` owns the time loop. Fields: `state` (u, v, theta, omega),
-    `fields` (the model's arrays), `record` (traces and tallies); compile-time constants: `scheme`."""
+    `fields` (the model's arrays), `record` (traces and tallies); compile-time constants: `scheme`.
+    With `correction` (a physics.time_dispersion.TimeDispersion) the source is its pre-warped table,
+    `stepped` = steps + its extra steps are run, and the traces come back corrected to `steps`."""
 
     def __init__(self, model, source, *, dt: float, steps: int, precision: str = "f64",
                  arch: str = "cpu", steps_per_launch: int = 8, threads: "int | None" = None,
-                 dt_critical: "float | None" = None, serial: bool = False):
+                 dt_critical: "float | None" = None, serial: bool = False, correction=None):
         t0 = time.perf_counter()
         self.arch = init_taichi(arch, precision, threads)
         self.model, self.source, self.dt, self.steps = model, source, dt, steps
@@ -57,7 +60,11 @@ class Solver:
         self.scheme = Scheme.of(model, source, dt=dt, precision=precision)
         self.state = State(model.n, self.scheme.real, model.rotation)
         self.fields = ModelFields(model, self.scheme)
-        self.record = Record(len(self.fields.receiver_grains), steps, self.scheme.real)
+        self.correction = correction
+        self.stepped = steps + (correction.extra_steps if correction else 0)
+        self.record = Record(len(self.fields.receiver_grains), self.stepped, self.scheme.real)
+        self.fields.upload_wavelet(self.scheme, self.stepped,
+                                   correction.source_table(self.stepped) if correction else None)
         self._first_launch = {}        # pass -> compile + first launch (s), kept out of the loop time
         self.setup_time = time.perf_counter() - t0
 
@@ -87,11 +94,11 @@ class Solver:
     # --- the time loop
 
     def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None) -> Result:
-        """Advance `steps` steps. Energy samples every `energy_every` steps (also the blow-up check),
-        wavefield frames every `frame_every` steps (0: none), each also handed to
+        """Advance `stepped` steps. Energy samples every `energy_every` steps (also the blow-up check),
+        wavefield frames every `frame_every` steps up to `steps` (0: none), each also handed to
         `on_frame(t, velocity, displacement)` (e.g. a live window)."""
         every = max(energy_every, 1)
-        stops = set(range(0, self.steps + 1, every)) | {self.steps}
+        stops = set(range(0, self.stepped + 1, every)) | {self.stepped}
         if frame_every:
             stops |= set(range(0, self.steps + 1, frame_every))
         series = {"t": [], "kinetic": [], "potential": [], "source_work": [], "absorbed": []}
@@ -102,12 +109,12 @@ class Solver:
         n = 0
         for stop in sorted(stops):
             n = self._advance(n, stop)
-            if n % every == 0 or n == self.steps:
+            if n % every == 0 or n == self.stepped:
                 self._sample_energy(n, series)
-            if frame_every and n % frame_every == 0:
+            if frame_every and n % frame_every == 0 and n <= self.steps:
                 self._sample_frame(n, frames, on_frame)
             if progress is not None:
-                progress(n, self.steps)
+                progress(n, self.stepped)
         ti.sync()
         first = sum(self._first_launch.values()) - first_before
         wall = {"setup": self.setup_time, "first_launches": first + readers,
@@ -153,10 +160,15 @@ class Solver:
     def _result(self, series: dict, frames: "dict | None", wall: dict) -> Result:
         tally = self.record.read()
         traces = self.record.trace.to_numpy()[: len(self.fields.receiver_grains)][self.fields.receiver_index]
+        raw = None
+        if self.correction is not None:    # the inverse transform: [R, stepped, 2] -> [R, steps, 2]
+            t = time.perf_counter()
+            raw, traces = traces, self.correction.correct(traces.transpose(0, 2, 1), self.steps).transpose(0, 2, 1)
+            wall["time_dispersion"] = time.perf_counter() - t
         if frames is not None:
             frames = {"t": np.array(frames["t"]), "velocity": np.stack(frames["velocity"]),
                       "displacement": np.stack(frames["displacement"])}
-        return Result(t=np.arange(self.steps) * self.dt, traces=traces,
+        return Result(t=np.arange(self.steps) * self.dt, traces=traces, raw_traces=raw,
                       energy={k: np.array(v) for k, v in series.items()}, frames=frames,
                       steps=self.steps, dt=self.dt, wall=wall,
                       opened_contact_steps=int(tally["open_contact_steps"]),
