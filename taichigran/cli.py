@@ -88,7 +88,8 @@ def add_fit(sub):
     p.add_argument("--model", choices=MODELS, default=None,
                    help="free space, box (method of images), both, or auto (box too for walls that reflect)")
     p.add_argument("--velocity", default=None, metavar="CHOICE|M/S",
-                   help="transport velocity: auto (lattice group velocity at the source frequency), eq10, "
+                   help="transport velocity: auto (the coherent field's P group velocity for a disordered "
+                   "packing, else the lattice group velocity at the source frequency), coherent, eq10, "
                    "measured, group, fit, or a speed in m/s")
     p.add_argument("--window", nargs=2, type=float, default=None, metavar=("T0", "T1"),
                    help="fit window in s (default: after the direct pulse to the end of the record)")

@@ -82,3 +82,41 @@ def test_coverage_check_finds_the_profile_too_narrow():
     assert out["profile"]["coverage"] < 0.3
     assert out["combined"]["coverage"] >= 0.9
     assert out["jackknife"]["n"] == 80 and math.isfinite(out["subset_l"][1])
+
+
+def test_fit_run_uses_the_coherent_velocity_and_the_realisations(tmp_path):
+    """A 4-realisation run folder of a disordered packing: the fit takes the coherent P group
+    velocity, each group's interval widens with the realisation scatter, l_ext sits beside l."""
+    import json
+
+    from test_fit import make_run
+
+    from taichigran.analysis import fit_run
+
+    run = make_run(tmp_path / "r", distances=(7e-3,), n_per=4, fit_table={"sensitivity": False})
+    with np.load(run / "traces.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    scatter = np.exp(0.3 * np.sin(np.outer(np.arange(1, 5), arrays["t"]) * 2e5))     # one wobble each
+    arrays["velocity"] = np.concatenate([arrays["velocity"] * np.sqrt(s)[None, :, None] for s in scatter])
+    for key in ("receiver_xy", "receiver_grain_xy", "receiver_ids", "receiver_group", "receiver_distance"):
+        arrays[key] = np.concatenate([arrays[key]] * 4)
+    arrays["realisation"] = np.repeat(np.arange(4), 4)
+    np.savez(run / "traces.npz", **arrays)
+    summary = json.loads((run / "summary.json").read_text())
+    summary["scene"]["packing"] = VACANCIES["packing"]
+    summary["coherent"] = {"P": {"group_velocity": 1000.0, "group_velocity_interval": [900.0, 1100.0],
+                                 "extinction_length": 2e-3, "extinction_interval": [1e-3, 4e-3],
+                                 "finite": True, "notes": []}}
+    (run / "summary.json").write_text(json.dumps(summary))
+    out = fit_run.fit_run(run)
+    g = out["groups"][0]
+    assert g["velocity_source"] == "coherent" and g["velocity"] == 1000.0
+    lo, hi = g["interval_realisations"]
+    assert lo < g["interval"][0] and hi > g["interval"][1]
+    assert g["realisation_spread"]["n_units"] == 4
+    assert g["extinction_length"] == 2e-3 and out["extinction_length"]["finite"]
+    del summary["coherent"]
+    (run / "summary.json").write_text(json.dumps(summary))
+    out = fit_run.fit_run(run)
+    assert out["groups"][0]["velocity_source"] == "group"
+    assert any("no measured P group velocity" in w for w in out["warnings"])

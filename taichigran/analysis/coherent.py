@@ -231,7 +231,8 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
     if st is None:
         return CoherentWave(**empty, notes=(f"no {wave} station shows a coherent arrival (an envelope peak "
                                             "where the direct wave can arrive): the coherent wave is below "
-                                            "the averaging noise, or no receiver lies on its rays",))
+                                            "the averaging noise, no receiver lies on its rays, or a wall "
+                                            "echo comes first",))
     v_guess = float(v_guess) if v_guess else math.sqrt(speeds[0] * speeds[1])
     choice, snr = _choose(st, *average(st, np.arange(n), v_guess), snr_min)
     v_ref, v_align = _reference_speeds(st, choice, v_guess, delay, n)

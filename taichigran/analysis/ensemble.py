@@ -3,9 +3,11 @@ disordered packing uses, and intervals of the fit that see the realisation-to-re
 
 - `measure_run`: P and S phase and group velocity and the extinction length l_ext of the coherent
   field (`taichigran.analysis.coherent`) from a run's traces and scene, for summary.json.
+- `format_coherent`: its lines in the printed summary.
 - `fit_velocity`: the transport velocity for the fit of a packing other than the perfect lattice,
   the coherent P wave's group velocity (m/s) where it was measured.
-- `extinction`: the coherent l_ext as fit.json sets it beside the RTE's l.
+- `extinction`, `fit_extras`: the coherent l_ext as fit.json sets it beside the RTE's l.
+- `group_interval`: fit.json's realisation-aware interval of one receiver group.
 - `realisation_interval`: a fit's interval widened by the jackknife over realisations
   (`taichigran.analysis.uncertainty`): l is fitted to the average over the realisations kept,
   leaving one realisation (or one of 16 blocks) out at a time.
@@ -54,8 +56,38 @@ def measure_run(traces: dict, scene: dict, theory: dict, box=None) -> dict:
                              source_xy=traces["source_xy"], direction=src["direction"],
                              frequency=src["frequency"], delay=src["delay"], speeds=speeds,
                              box=box if rigid else None, deterministic=deterministic)
+    out = {w: c.to_dict() for w, c in waves.items()}
+    if deterministic and "S" in out and theory.get("vs_group_source_frequency") is None:
+        out["S"] = {**out["S"], **{k: None for k in ("phase_velocity", "group_velocity", "extinction_length")},
+                    "notes": ["the lattice has no S branch at the source frequency across the force "
+                              "(lattice theory): what arrives there is no S wave"]}
     return {"method": METHOD, "deterministic": deterministic, "realisations": int(np.unique(realisation).size),
-            **{w: c.to_dict() for w, c in waves.items()}}
+            **out}
+
+
+def format_coherent(coherent_run: dict | None) -> list[str]:
+    """The printed summary's lines for `measure_run`'s dict: per wave v_phase, v_group, l_ext (or why
+    not), with intervals; none without a measurement."""
+    lines = []
+    for w in ("P", "S"):
+        c = (coherent_run or {}).get(w)
+        if not c:
+            continue
+
+        def val(x, iv, scale=1.0, unit="m/s", fmt=".0f"):
+            if x is None:
+                return "-"
+            if iv and iv[0] is not None:
+                hi = "inf" if iv[1] is None else f"{iv[1] * scale:{fmt}}"
+                return f"{x * scale:{fmt}} ({iv[0] * scale:{fmt}}-{hi}) {unit}"
+            return f"{x * scale:{fmt}} {unit}"
+
+        l_ext = (val(c["extinction_length"], c["extinction_interval"], 1e3, "mm", ".2f") if c["finite"]
+                 else "no finite value")
+        line = (f"  coherent {w}: phase {val(c['phase_velocity'], c['phase_velocity_interval'])}, group "
+                f"{val(c['group_velocity'], c['group_velocity_interval'])}, l_ext {l_ext}")
+        lines.append(line + (f" ({c['notes'][0].split(';')[0]})" if c["notes"] and not c["finite"] else ""))
+    return lines
 
 
 def fit_velocity(summary: dict):
@@ -93,6 +125,26 @@ def realisation_interval(fit_l, n, value, profile, confidence=0.95) -> dict:
             "note": f"{why}: the interval leaves out the realisation-to-realisation scatter"}}
     return {"interval_realisations": list(combine(value, profile, spread, confidence)),
             "realisation_spread": spread.to_dict()}
+
+
+def group_interval(entry: dict, idx, realisation, fit_l) -> dict:
+    """fit.json's realisation-aware interval of one receiver group (entry: its fit.json entry, idx its
+    traces, realisation [n_traces] or None). fit_l(traces) -> l (m) refits the group's mean envelope
+    of those traces. {} when the group has no mean free path."""
+    if entry.get("mean_free_path") is None:
+        return {}
+    parts = per_realisation(idx, np.zeros(int(np.max(idx)) + 1, int) if realisation is None else realisation)
+    return realisation_interval(lambda keep: fit_l(np.concatenate([parts[k] for k in keep])), len(parts),
+                                entry["mean_free_path"], entry["interval"])
+
+
+def fit_extras(summary: dict, groups: list) -> dict:
+    """What fit.json adds from the coherent field: "coherent" (summary.json's) and "extinction_length"
+    (`extinction`), the latter also set in each group's entry beside its mean free path."""
+    ext = extinction(summary.get("coherent"))
+    for g in groups:
+        g["extinction_length"] = ext["value"]
+    return {"coherent": summary.get("coherent"), "extinction_length": ext}
 
 
 def extinction(coherent_run: dict | None) -> dict:

@@ -9,8 +9,11 @@ distance, velocity and where it came from, mean free path with its interval, abs
 misfit, window, smoothing, warnings). ``fit.png`` (paper Fig. 5(c-d) / Fig. 7 style, with a
 sensitivity panel) is drawn by the `plot` function the caller passes (`taichigran.viz.fit_plot`).
 
-Which velocity (``velocity="auto"``): the lattice group velocity of P waves at the source frequency
-(summary ``theory.vp_group_source_frequency``), falling back to the measured speed and then Eq. 10.
+Which velocity (``velocity="auto"``): for a packing other than the perfect lattice, the coherent field's
+P group velocity where it was measured (summary ``coherent``, `taichigran.analysis.ensemble`); else the
+lattice group velocity of P waves at the source frequency (summary ``theory.vp_group_source_frequency``),
+falling back to the measured speed and then Eq. 10. Each group's l also gets an interval that sees the
+realisation-to-realisation scatter (``interval_realisations``) and the coherent l_ext beside it.
 Eq. 2's v is the speed at which energy is carried. In the DEM lattice at 400 kHz (0.6 of the cut-off
 frequency) energy travels at the group velocity, 20-25 % below Eq. 10's long-wave vP (docs/model.md,
 "Dispersion at 400 kHz"). Far from the source the envelope constrains mainly the product v l, so
@@ -29,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from taichigran.analysis import ensemble, inversion
 from taichigran.analysis import envelope as env
-from taichigran.analysis import inversion
 from taichigran.config.fit import PULSE_PERIODS, FitConfig, choose_velocity, is_number, override, parse_fit_table
 from taichigran.errors import UserError
 from taichigran.io.atomic import save_json
@@ -109,8 +112,10 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     warnings += more
     fitted = [_fit_group(run, int(gid), e_g, idx) for gid, e_g, idx in zip(ids, group_energy, members)]
     groups = [entry for entry, _ in fitted]
+    for entry, idx in zip(groups, members):     # intervals that see the realisations (analysis.ensemble)
+        entry.update(ensemble.group_interval(entry, idx, traces.get("realisation"), _refit(run, energy, entry)))
     joint = _joint_fit(run, ids, group_energy, members) if len(ids) > 1 else None
-    out = _summary(run, band, groups, joint, warnings)
+    out = {**_summary(run, band, groups, joint, warnings), **ensemble.fit_extras(summary, groups)}
     if plot is not None:
         figure = FitFigure(run.t, frequency, cfg.smoothing, run.models, run.primary,
                            [(entry, e_g, fits) for (entry, fits), e_g in zip(fitted, group_energy)])
@@ -225,6 +230,11 @@ def _velocities(summary):
         v = _get(summary, *keys)
         if is_number(v) and v > 0:
             out[name] = float(v)
+    v, _, why = ensemble.fit_velocity(summary)     # the coherent P group velocity (analysis.ensemble)
+    if v is not None:
+        out["coherent"] = v
+    elif not ensemble.is_perfect_lattice(_scene(summary)):
+        warn.append(f"{why}: the fit uses the lattice's velocity, which a disordered packing need not share")
     ref = out.get("eq10")
     for name in [k for k in out if k != "eq10"]:
         if ref and not ref / 3 <= out[name] <= 3 * ref:
@@ -252,6 +262,15 @@ def _fit_one(t, energy, model, velocity, geometry, window, smoothing_s, fit_abso
         return inversion.fit(t, energy, **kw), None
     except ValueError as err:
         return None, str(err)
+
+
+def _refit(run: _Run, energy, entry):
+    """fit_l(idx): l (m, NaN: none) of the group's reported fit to the mean envelope of receivers idx."""
+    def fit_l(idx):
+        f, _ = _fit_one(run.t, energy[idx].mean(axis=0), run.primary, run.velocity, run.geometry(idx),
+                        entry["window"], run.smoothing_s, run.cfg.fit_absorption)
+        return f.mean_free_path if f is not None and f.ok else float("nan")
+    return fit_l
 
 
 def _entry(f: inversion.Fit | None, err: str | None, velocity_label: str):

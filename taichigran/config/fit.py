@@ -9,7 +9,7 @@ from taichigran.config.validate import Table
 from taichigran.errors import UserError
 
 MODELS = ("auto", "free", "box", "both")
-VELOCITIES = ("auto", "eq10", "measured", "group", "fit")
+VELOCITIES = ("auto", "coherent", "eq10", "measured", "group", "fit")
 ENVELOPES = ("kinetic", "quadrature")
 # the velocity range searched when velocity = "fit", as fractions of Eq. 10's vP
 FIT_VELOCITY_RANGE = (0.5, 1.2)
@@ -22,7 +22,9 @@ class FitConfig:
     """Options of a fit (the scene's ``[fit]`` table; the CLI flags override them).
 
     model: "auto" (free space for absorbing boundaries, both models for rigid or free walls), "free",
-    "box", "both". velocity: "auto" | "eq10" | "measured" | "group" | "fit" or a speed in m/s.
+    "box", "both". velocity: "auto" (the coherent field's P group velocity for a disordered packing
+    where it was measured, else the lattice's group velocity) | "coherent" | "eq10" | "measured" |
+    "group" | "fit" or a speed in m/s.
     window: (t0, t1) s fitted, None for the default (front + 1.5 periods + half the smoothing, to the
     end of the record). smoothing: moving average in source periods (0: none). fit_absorption: fit
     intrinsic absorption b (1/s) too. envelope: "kinetic" (1/2 m |v|^2) or "quadrature" (Hilbert).
@@ -122,10 +124,10 @@ def choose_velocity(choice, available: dict, where: str):
     warn = []
     if is_number(choice):
         return float(choice), "user", warn
-    if choice == "auto":
-        for name in ("group", "measured", "eq10"):
+    if choice == "auto":        # the coherent P group velocity where a disordered packing has one (issue 16)
+        for name in ("coherent", "group", "measured", "eq10"):
             if name in available:
-                if name != "group":
+                if name not in ("coherent", "group"):
                     warn.append(f"no lattice group velocity in summary.json; using {name} velocity")
                 return available[name], name, warn
         raise UserError(f"{where}: no velocity in summary.json (theory.vp_eq10, "

@@ -10,6 +10,8 @@ The method, in the order of the paper's Section 3, one function a step:
   measure_speeds     P and S speeds from first arrivals (analysis.arrivals)
   energy_balance     source work = kinetic + potential + absorbed, to round-off
   write_run_folder   traces.npz, energy.npz, frames.npz (io.runfolder) and summary.json
+  measure_run        P and S phase and group velocity and l_ext of the coherent field, the realisation
+                     average (analysis.ensemble, analysis.coherent), into summary.json "coherent"
 then, when asked, the RTE fit (analysis.fit_run) and the pictures (viz.movie). SI units throughout.
 """
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from taichigran.analysis import arrivals
+from taichigran.analysis.ensemble import format_coherent, measure_run
 from taichigran.analysis.fit_run import fit_run
 from taichigran.backend import resolve_arch
 from taichigran.errors import SimulationError, UserError
@@ -32,7 +35,7 @@ from taichigran.geometry.build import build_packing
 from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
-from taichigran.io.runfolder import json_safe, write_arrays
+from taichigran.io.runfolder import json_safe, load_traces, write_arrays
 from taichigran.physics import lattice as theory
 from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
@@ -74,6 +77,9 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     t0 = time.perf_counter()
     write_run_folder(out, scene, sim.packing, sim.model, sim.result)
     wall["write"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    summary["coherent"] = measure_run(load_traces(out), summary["scene"], summary["theory"], summary["box"])
+    wall["coherent"] = time.perf_counter() - t0
     save_json(out / "summary.json", summary)
     if fit and scene.fit is not None:
         t0 = time.perf_counter()
@@ -405,6 +411,7 @@ def format_summary(s: dict, out: Path) -> str:
         f"measured {speed(me.get('vp'))}",
         f"  vS: Eq. 10 {speed(th['vs_eq10'])}, lattice group {speed(th['vs_group_source_frequency'])}, "
         f"measured {speed(me.get('vs'))}",
+        *format_coherent(s.get("coherent")),
         f"  energy: source work {e['source_work']:.4g} J = kinetic {e['kinetic']:.4g} + potential "
         f"{e['potential']:.4g} + absorbed {e['absorbed']:.4g} (balance error "
         f"{e['balance_error_relative']:.1e})",

@@ -2,7 +2,8 @@
 
 fit.png, top row, one panel per receiver group: the normalised energy envelope (grey), its moving average over
 the smoothing window (black) and the fitted Eq. 2 of each model (red; the reported model solid), on a
-log axis against time (µs), the fit window shaded. Bottom: the mean free path (mm) with its interval
+log axis against time (µs), the fit window shaded; the title also gives l's interval with the
+realisation scatter and the coherent field's l_ext (fit.json). Bottom: the mean free path (mm) with its interval
 for each row of the sensitivity table (window end, velocity, smoothing); a cross where there is no
 result. Input: `taichigran.analysis.fit_run.FitFigure` (what `fit_run(..., plot=plot_fit)` passes).
 `format_table`: fit.json (the dict `fit_run` returns) as the table the `fit` and `scene` verbs print.
@@ -65,9 +66,12 @@ def _envelope_panel(ax, figure, entry, e_g, fits, n_smooth):
     if pos.size:
         ax.set_ylim(max(pos.min(), pos.max() * 1e-6), pos.max() * 3)
     v = entry["velocity"]
+    iv, l_ext = entry.get("interval_realisations"), entry.get("extinction_length")   # issue 16
+    beside = ((f"l {iv[0] * 1e3:.3g}-{iv[1] * 1e3:.3g} mm with realisations; " if iv and None not in iv else "")
+              + "coherent l_ext " + (f"{l_ext * 1e3:.3g} mm" if l_ext else "none"))
     ax.set(xlabel="time (µs)", ylabel="energy / window mean",
            title=f"{entry['name']}\nL = {entry['distance'] * 1e3:.3g} mm, v = "
-                 + (f"{v:.4g} m/s ({entry['velocity_source']})" if v else "?"))
+                 + (f"{v:.4g} m/s ({entry['velocity_source']})" if v else "?") + f"\n{beside}")
     ax.legend(fontsize=7, loc="lower left")
 
 
