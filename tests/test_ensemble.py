@@ -84,24 +84,31 @@ def test_coverage_check_finds_the_profile_too_narrow():
     assert out["jackknife"]["n"] == 80 and math.isfinite(out["subset_l"][1])
 
 
+def ensemble_run(path, n_real):
+    """A run folder of n_real realisations of one ring (test_fit.make_run's Eq. 2 envelopes), each
+    realisation's energy wobbling by its own factor exp(0.3 sin(k 2e5 t)) (k = 1..n_real)."""
+    from test_fit import make_run
+
+    run = make_run(path, distances=(7e-3,), n_per=4, fit_table={"sensitivity": False})
+    with np.load(run / "traces.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    scatter = np.exp(0.3 * np.sin(np.outer(np.arange(1, n_real + 1), arrays["t"]) * 2e5))
+    arrays["velocity"] = np.concatenate([arrays["velocity"] * np.sqrt(s)[None, :, None] for s in scatter])
+    for key in ("receiver_xy", "receiver_grain_xy", "receiver_ids", "receiver_group", "receiver_distance"):
+        arrays[key] = np.concatenate([arrays[key]] * n_real)
+    arrays["realisation"] = np.repeat(np.arange(n_real), 4)
+    np.savez(run / "traces.npz", **arrays)
+    return run
+
+
 def test_fit_run_uses_the_coherent_velocity_and_the_realisations(tmp_path):
     """A 4-realisation run folder of a disordered packing: the fit takes the coherent P group
     velocity, each group's interval widens with the realisation scatter, l_ext sits beside l."""
     import json
 
-    from test_fit import make_run
-
     from taichigran.analysis import fit_run
 
-    run = make_run(tmp_path / "r", distances=(7e-3,), n_per=4, fit_table={"sensitivity": False})
-    with np.load(run / "traces.npz") as z:
-        arrays = {k: z[k] for k in z.files}
-    scatter = np.exp(0.3 * np.sin(np.outer(np.arange(1, 5), arrays["t"]) * 2e5))     # one wobble each
-    arrays["velocity"] = np.concatenate([arrays["velocity"] * np.sqrt(s)[None, :, None] for s in scatter])
-    for key in ("receiver_xy", "receiver_grain_xy", "receiver_ids", "receiver_group", "receiver_distance"):
-        arrays[key] = np.concatenate([arrays[key]] * 4)
-    arrays["realisation"] = np.repeat(np.arange(4), 4)
-    np.savez(run / "traces.npz", **arrays)
+    run = ensemble_run(tmp_path / "r", 4)
     summary = json.loads((run / "summary.json").read_text())
     summary["scene"]["packing"] = VACANCIES["packing"]
     summary["coherent"] = {"P": {"group_velocity": 1000.0, "group_velocity_interval": [900.0, 1100.0],
@@ -120,3 +127,20 @@ def test_fit_run_uses_the_coherent_velocity_and_the_realisations(tmp_path):
     out = fit_run.fit_run(run)
     assert out["groups"][0]["velocity_source"] == "group"
     assert any("no measured P group velocity" in w for w in out["warnings"])
+
+
+def test_interval_coverage_of_a_run_folder(tmp_path):
+    """The calibration check end to end on an 8-realisation folder, subsets of 2: every subset fitted
+    through fit_run; the realisation-aware intervals are the wider ones."""
+    from taichigran.analysis.calibration import interval_coverage, write_subset
+
+    run = ensemble_run(tmp_path / "r", 8)
+    sub = write_subset(run, [1, 5], tmp_path / "sub")
+    with np.load(sub / "traces.npz") as z:
+        assert sorted(set(z["realisation"].tolist())) == [1, 5] and z["velocity"].shape[0] == 8
+    out = interval_coverage(run, size=2)
+    assert out["n_realisations"] == 8 and out["subsets"] == 4
+    g = out["groups"][0]
+    assert g["profile"]["n"] == g["combined"]["n"] == 4
+    assert g["combined"]["covered"] >= g["profile"]["covered"]
+    assert out["pooled"]["combined"]["n"] == 4
