@@ -167,7 +167,7 @@ def trace_data(tr, summary, raster) -> dict | None:
     real = np.asarray(tr.get("realisation", np.zeros(n_rec)), int)
     return {"t": _f32_b64(t[::step]), "nt": len(t[::step]), "n": n_rec, "step": step,
             "velocity": _f32_b64(vel[:, ::step]), "envelope": _f32_b64(np.nan_to_num(energy[:, ::step])),
-            "envelope_unit": "J" if mass else "m^2/s^2", "smoothing_samples": n_smooth,
+            "envelope_unit": "J" if mass else "m^2/s^2",
             "names": _names(summary, groups), "group": groups.tolist(),
             "pixel": np.round(np.stack([col, row], 1), 2).tolist(), "on_map": (real == 0).tolist()}
 
