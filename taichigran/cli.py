@@ -16,6 +16,7 @@ from taichigran.config import scene as scene_mod
 from taichigran.config.fit import MODELS
 from taichigran.config.validate import parse_overrides
 from taichigran.errors import SimulationError, UserError
+from taichigran.io.paths import check_run_folder
 from taichigran.io.runfolder import load_fit
 from taichigran.physics.absorber import DEFAULT_POWER
 from taichigran.pipeline import absorption, api, bench, inspect_packing, run_scene, sweep
@@ -152,6 +153,7 @@ def add_render(sub):
 
 
 def render_verb(args) -> int:
+    check_run_folder(args.run_dir, "render")
     if args.format == "html":
         print(viewer.write_viewer(args.run_dir, size=args.size, fps=args.fps, budget=int(args.budget * 1e6),
                                   progress=not args.quiet))

@@ -37,7 +37,8 @@ from taichigran.analysis import envelope as env
 from taichigran.config.fit import PULSE_PERIODS, FitConfig, choose_velocity, is_number, override, parse_fit_table
 from taichigran.errors import UserError
 from taichigran.io.atomic import save_json
-from taichigran.io.runfolder import json_safe, load_summary, load_traces
+from taichigran.io.paths import check_run_folder
+from taichigran.io.runfolder import digest, json_safe, load_summary, load_traces
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,7 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     Returns the dictionary written to fit.json.
     """
     clock = time.perf_counter()
-    run_dir = Path(run_dir)
+    run_dir = check_run_folder(run_dir, "fit")     # writable, before any work
     traces, summary = _load_run(run_dir)
     cfg = _resolve_config(run_dir, summary, config, model=model, velocity=velocity, window=window,
                           smoothing=smoothing, fit_absorption=fit_absorption)
@@ -121,6 +122,7 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
                            [(entry, e_g, fits) for (entry, fits), e_g in zip(fitted, group_energy)])
         _draw(plot, run_dir / "fit.png", figure, out)
     out["wall_time"] = time.perf_counter() - clock
+    out["made_from"] = {"traces.npz": digest(run_dir / "traces.npz")}   # the traces this fit belongs to
     out = json_safe(out)
     save_json(run_dir / "fit.json", out)
     return out
@@ -410,6 +412,7 @@ def _draw(plot, path, figure, out):
         plot(path, figure)
         out["figure"] = path.name
     except Exception as err:
+        path.unlink(missing_ok=True)       # an older fit's figure must not pass for this one's
         out["warnings"].append(f"{path.name} not drawn: {type(err).__name__}: {err}")
 
 

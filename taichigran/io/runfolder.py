@@ -1,15 +1,21 @@
 """The run folder (README, "Run folder"): reading its files back, checked, with one-line errors."""
 from __future__ import annotations
 
+import fnmatch
+import hashlib
 import json
 import math
+import os
+import shutil
+import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from taichigran.errors import UserError
-from taichigran.io.atomic import save_npz
+from taichigran.io.atomic import save_json, save_npz
+from taichigran.io.paths import check_folder
 
 FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
               "receiver_ids", "box")
@@ -19,6 +25,100 @@ FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "sour
 TRACE_KEYS = ("t", "velocity", "receiver_grain_xy", "receiver_group", "receiver_distance", "source_xy")
 ENERGY_KEYS = ("t", "kinetic", "potential", "source_work", "absorbed")
 ARRAY_FILES = {"traces.npz": TRACE_KEYS, "energy.npz": ENERGY_KEYS, "frames.npz": FRAME_KEYS}
+# what a run folder may hold (README, "Run folder"); ".*": temporary files of atomic writes
+RUN_FILES = ("traces.npz", "energy.npz", "frames.npz", "summary.json", "fit.json", "fit.png", "pictures.json",
+             "snapshot_*.png", "movie_*", "viewer.html", "wavefield.pvd", "vtk", "packing.png", ".*")
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing a run: one run per folder, the new one staged beside the old and swapped in whole
+
+
+def check_new_run_folder(out) -> Path:
+    """`out` can take a new run, checked before any work: a folder that can be written (io.paths),
+    and if it exists, a run folder (only RUN_FILES: it is replaced as a whole, so nothing else of
+    the user's may be in it)."""
+    out = check_folder(out, "--out")
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir()
+                         if not any(fnmatch.fnmatch(p.name, pat) for pat in RUN_FILES))
+        if foreign:
+            more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+            raise UserError(f"--out {out}: holds {foreign[0]!r}{more}, which no run writes; a new run "
+                            "replaces its folder as a whole, so give a new folder or a run folder")
+    check_folder(out.absolute().parent, "--out")       # the swap renames out within its parent
+    return out
+
+
+class Staging:
+    """A new run written into a hidden sibling of its folder `out` (``.<name>.new-*``), then swapped
+    in whole by `commit` (the old run moved aside and deleted), or removed by `discard`; a reader of
+    `out` sees the old run or the new one, never a mixture."""
+
+    def __init__(self, out):
+        self.out = Path(out)
+        self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        self.dir = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.new-", dir=self.out.absolute().parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.dir, 0o777 & ~umask)  # mkdtemp makes 0700; a run folder is for sharing
+
+    def commit(self) -> Path:
+        """Swap the staged run in for the old one (if any); returns `out`."""
+        old = None
+        if self.out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.old-", dir=self.dir.parent))
+            os.replace(self.out, old)          # onto the empty folder just made
+        try:
+            os.replace(self.dir, self.out)
+        except BaseException:
+            if old is not None:
+                os.replace(old, self.out)
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.out
+
+    def discard(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+PICTURES = "pictures.json"
+
+
+def pictures_record(run_dir, source: str = "frames.npz") -> dict:
+    """pictures.json of `run_dir` for the present bytes of `source`: {"made_from": {source: digest},
+    "files": {name: how it was drawn}}. A record made from other bytes (frames replaced since) has its
+    pictures deleted, since they show another run, and starts empty."""
+    run_dir = Path(run_dir)
+    made = {source: digest(run_dir / source)}
+    try:
+        record = json.loads((run_dir / PICTURES).read_text())
+    except (OSError, ValueError):
+        record = None
+    if isinstance(record, dict) and record.get("made_from") == made and isinstance(record.get("files"), dict):
+        return record
+    for name in (record.get("files") or {}) if isinstance(record, dict) else ():
+        rel = Path(str(name))
+        if not rel.is_absolute() and ".." not in rel.parts:
+            (run_dir / rel).unlink(missing_ok=True)
+    return {"made_from": made, "files": {}}
+
+
+def save_pictures(run_dir, record: dict, drawn: dict) -> Path:
+    """Add `drawn` ({path: how it was drawn}) to `record` and write it as pictures.json."""
+    run_dir = Path(run_dir)
+    record["files"].update({str(Path(p).relative_to(run_dir)): json_safe(how) for p, how in drawn.items()})
+    return save_json(run_dir / PICTURES, record)
+
+
+def digest(path) -> str:
+    """sha256 of a file's bytes, "sha256:<hex>": which traces (frames) a fit (picture) was made from."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
 
 
 def write_arrays(run_dir, name: str, **arrays) -> Path:

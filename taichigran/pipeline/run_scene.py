@@ -35,7 +35,7 @@ from taichigran.geometry.build import build_packing
 from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
-from taichigran.io.runfolder import json_safe, load_traces, write_arrays
+from taichigran.io.runfolder import Staging, check_new_run_folder, json_safe, load_traces, write_arrays
 from taichigran.physics import lattice as theory
 from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
@@ -68,30 +68,54 @@ class Simulation:
 
 def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progress: bool = True,
               show: bool = False, threads: int | None = None) -> dict:
-    """Run `scene`, write its run folder `out`, return the summary (also in summary.json)."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: --out must be a folder, and this is a file")
+    """Run `scene` and write its run folder `out`, then fit and draw it there; return the summary (also
+    in summary.json). The run is written beside `out` and swapped in whole (io.runfolder.Staging): an
+    old run there is replaced, none of its files stays; an interrupted run leaves the old one as it was.
+    The fit and the pictures follow in the new folder (an interrupt there leaves the run without them)."""
+    out = check_new_run_folder(out)        # before any work: the results must be able to land
     sim = simulate(scene, progress=progress, threads=threads, show=show)
+    staging = Staging(out)
+    try:
+        write_run(staging.dir, scene, sim)
+    except BaseException:
+        staging.discard()
+        raise
+    staging.commit()
+    derive(out, scene, sim.summary, fit=fit, render=render, progress=progress)
+    return sim.summary
+
+
+def write_run(folder: Path, scene, sim: Simulation) -> None:
+    """The run's own files: the arrays (write_run_folder), the coherent field measured from the traces
+    (analysis.ensemble) and summary.json."""
     summary, wall = sim.summary, sim.summary["wall_time"]
     t0 = time.perf_counter()
-    write_run_folder(out, scene, sim.packing, sim.model, sim.result)
+    write_run_folder(folder, scene, sim.packing, sim.model, sim.result)
     wall["write"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    summary["coherent"] = measure_run(load_traces(out), summary["scene"], summary["theory"], summary["box"])
+    summary["coherent"] = measure_run(load_traces(folder), summary["scene"], summary["theory"], summary["box"])
     wall["coherent"] = time.perf_counter() - t0
-    save_json(out / "summary.json", summary)
+    save_json(folder / "summary.json", summary)
+
+
+def derive(out: Path, scene, summary: dict, *, fit: bool, render: bool, progress: bool) -> None:
+    """What is made from the run's files: the [fit] (fit.json, fit.png) and the pictures (snapshots,
+    movie, viewer.html); a run without frames (frame_interval = 0) has no pictures, and says so."""
+    wall = summary["wall_time"]
     if fit and scene.fit is not None:
         t0 = time.perf_counter()
         fit_run(out, config=scene.fit, plot=plot_fit)
         wall["fit"] = time.perf_counter() - t0
-    if render:
+    if render and not (out / "frames.npz").is_file():
+        if progress:
+            print(f"render: {scene.name} saved no frames ([output] frame_interval = 0): no pictures",
+                  file=sys.stderr)
+    elif render:
         t0 = time.perf_counter()
         render_run(out, progress=progress)
         write_scene_viewer(out, progress=progress)   # viewer.html (docs/viewer.md)
         wall["render"] = time.perf_counter() - t0
     save_json(out / "summary.json", summary)
-    return summary
 
 
 def simulate(scene, *, progress: bool = False, threads: int | None = None,

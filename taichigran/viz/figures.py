@@ -24,6 +24,7 @@ from taichigran.analysis import rte
 from taichigran.errors import UserError
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_figure
+from taichigran.io.paths import check_folder, check_image
 from taichigran.io.runfolder import TRACE_KEYS, load_frames, load_npz
 from taichigran.viz.movie import scale_samples
 from taichigran.viz.raster import ColourScale, Raster, field_values, frame_extent
@@ -108,10 +109,11 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="line
     out_dir: default ``<run_a>/../compare_<a>_<b>``. Returns the two PNG paths.
     """
     run_a, run_b = Path(run_a), Path(run_b)
+    out_dir = check_folder(out_dir if out_dir is not None else
+                           run_a.resolve().parent / f"compare_{run_a.resolve().name}_{run_b.resolve().name}",
+                           "compare --out")
     fa, fb = load_frames(run_a), load_frames(run_b)
     ta, tb = _load_traces(run_a), _load_traces(run_b)
-    out_dir = Path(out_dir) if out_dir is not None else \
-        run_a.resolve().parent / f"compare_{run_a.resolve().name}_{run_b.resolve().name}"
     names = [boundary_kind(run_a) or run_a.name, boundary_kind(run_b) or run_b.name]
     if fa["xy"].shape != fb["xy"].shape or not np.allclose(fa["xy"], fb["xy"]):
         print(f"compare: {run_a} and {run_b} hold different grains ({len(fa['xy'])} and "
@@ -198,6 +200,7 @@ def rte_figure1(path="rte.png"):
     Writes `path` (format from the suffix) atomically and returns it. Coherent deltas are marked by
     dotted vertical lines at tau = gamma.
     """
+    path = check_image(path, "rte")
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

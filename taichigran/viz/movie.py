@@ -30,7 +30,8 @@ import numpy as np
 
 from taichigran.errors import UserError
 from taichigran.io.atomic import atomic_write
-from taichigran.io.runfolder import load_frames
+from taichigran.io.paths import check_run_folder
+from taichigran.io.runfolder import load_frames, pictures_record, save_pictures
 from taichigran.io.vtk import require_meshio, write_vtk_series
 from taichigran.viz.raster import ColourScale, FrameComposer, Raster, field_values, frame_extent
 
@@ -184,9 +185,10 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
     cmap: a matplotlib colour map. every: the movie takes every ``every``-th frame (smaller files).
     movie=False: snapshots only. Returns the paths written.
     """
-    run_dir = Path(run_dir)
+    run_dir = check_run_folder(run_dir, "render")
     _check_options(fmt, fps, every, vtk)
     frames = load_frames(run_dir)
+    record = pictures_record(run_dir)      # pictures.json: which frames.npz the pictures show
     t = frames["t"]
     if snapshot_times is None:
         snapshot_times = [t[0] + q * (t[-1] - t[0]) for q in (0.1, 0.25, 0.5, 1.0)]
@@ -211,6 +213,8 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
         raise
     if vtk:
         written += write_vtk_series(run_dir, frames, progress=progress)
+    how = {"field": field, "scale": sc.kind, "vmin": sc.vmin, "vmax": sc.vmax, "cmap": sc.cmap, "size": size}
+    save_pictures(run_dir, record, {p: how for p in written})
     return written
 
 
