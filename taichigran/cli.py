@@ -266,6 +266,10 @@ def add_absorption(sub):
     p.add_argument("--quick", action="store_true", help="100, 400, 600 kHz at 0, 30, 60 deg, P only, and a "
                    "shorter Receiver 1 run: under a minute (the default: about 2 min)")
     p.add_argument("--no-receiver1", action="store_true", help="skip the Fig. 3 Receiver 1 runs (Taichi)")
+    p.add_argument("--packing", metavar="SCENE", help="instead: Receiver 1 in the packing of SCENE (any kind, "
+                   "e.g. porous.toml) at --frequencies (default 200e3,400e3) against its own undamped "
+                   "continuation, for the dashpots and layers of 20, 30 and the default grains (or --layer-grains)")
+    p.add_argument("--duration", type=float, default=60e-6, help="with --packing: the run (s, default 60e-6)")
     p.add_argument("--out", type=Path, default=Path("media"), help="folder for absorption.png (default media)")
     p.add_argument("--json", type=Path, help="table as JSON (default OUT/absorption.json)")
     p.add_argument("--csv", type=Path, help="table as CSV (default OUT/absorption.csv)")
@@ -278,6 +282,10 @@ def add_absorption(sub):
 def absorption_verb(args) -> int:
     if args.replot is not None:
         text, paths = absorption.replot(args.replot, args.out, args.csv)
+    elif args.packing is not None:
+        text, paths = absorption.measure_packing(args.packing, frequencies=args.frequencies,
+                                                 duration=args.duration, layer_grains=args.layer_grains,
+                                                 out=args.out, json_path=args.json, progress=not args.quiet)
     else:
         text, paths = absorption.measure_boundaries(
             boundaries=args.boundary, frequencies=args.frequencies, angles=args.angles,

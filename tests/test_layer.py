@@ -11,6 +11,7 @@ from taichigran.geometry import layer
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
 from taichigran.physics import absorber
+from taichigran.pipeline.receiver1 import receiver1_scene
 from taichigran.pipeline.run_scene import simulate
 from taichigran.simulation import model as model_mod
 
@@ -130,7 +131,6 @@ def test_default_layer_follows_the_source_frequency():
     ({"kind": "layer", "layer_grains": 0}, {}, "layer_grains: must be >= 1"),
     ({"kind": "layer", "layer_damping": -1.0}, {}, "layer_damping: must be >= 0"),
     ({"kind": "layer", "layer_power": 0}, {}, "layer_power: must be > 0"),
-    ({"kind": "layer"}, {"kind": "random"}, "needs \\[packing\\] kind = \"hexagonal\""),
 ])
 def test_layer_scene_errors(boundary, packing, match):
     with pytest.raises(UserError, match=match):
@@ -221,3 +221,33 @@ def test_mirrored_band_is_the_same_kind_of_packing(random_region):
     g_max = 0.2 * math.sqrt(3e9 / np.median(mass))
     assert np.allclose(gamma[inside], g_max * np.sum(np.clip(d[inside] / 12, 0, 1) ** 2, axis=1))
     assert gamma[inside].max() > 0.5 * g_max and np.all(gamma > 0)
+
+
+def test_layer_absorbs_in_a_random_packing():
+    """Receiver 1, 3.5 mm from a 400 kHz source at the centre of a 12 x 12 mm random packing, against
+    the region continued by its undamped mirror band: a 10-grain layer takes >= 99.9 % of the energy
+    the rigid box reflects, the dashpots on the outermost grains about a quarter of it."""
+    scene = make_scene(packing={"kind": "random", "width": 12e-3, "height": 12e-3, "radius_spread": 0.2,
+                                "seed": 2}, boundary={"kind": "layer"}, source={"position": [6e-3, 6e-3]},
+                       receivers=[{"position": [9e-3, 6e-3]}])
+    r = receiver1_scene(scene, 400e3, duration=25e-6, distance=3.5e-3, layers=(10,))["kinds"]
+    assert r["layer 10"]["absorbed_energy"] > 0.999
+    assert r["absorbing"]["absorbed_energy"] < 0.6
+    assert r["layer 10"]["grains"] > 3 * r["rigid"]["grains"]
+
+
+def test_absorption_verb_measures_in_a_scenes_packing(tmp_path, capsys):
+    """`absorption --packing SCENE`: Receiver 1 in that scene's packing, written to
+    OUT/absorption_<name>.json, one row per frequency."""
+    import json
+
+    from taichigran.cli import main
+    scene = tmp_path / "small_random.toml"
+    scene.write_text('name = "small_random"\n[packing]\nkind = "random"\nwidth = 12e-3\nheight = 12e-3\n'
+                     'radius_spread = 0.2\nseed = 2\n[source]\nposition = [6e-3, 6e-3]\n')
+    assert main(["absorption", "--packing", str(scene), "--frequencies", "400e3", "--duration", "16e-6",
+                 "--layer-grains", "8", "--out", str(tmp_path), "--quiet"]) == 0
+    assert "layer 8" in capsys.readouterr().out
+    (row,) = json.loads((tmp_path / "absorption_small_random.json").read_text())["receiver1"]
+    assert row["packing"] == "random" and row["frequency"] == 400e3
+    assert row["kinds"]["layer 8"]["absorbed_energy"] > row["kinds"]["absorbing"]["absorbed_energy"]

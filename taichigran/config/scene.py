@@ -59,8 +59,9 @@ class Packing:
 class Boundary:
     """rigid: walls (grain-wall springs of stiffness Kn) at the packing's outer edges.
     absorbing: the impedance-matched dashpot of Eq. 11 on the outermost grains.
-    layer: a graded damping layer of `layer_grains` grains added outside width x height
-    (taichigran.geometry.layer): gamma = layer_damping sqrt(Kn/m) (d/L)^layer_power, then the matched dashpot.
+    layer: a graded damping layer of `layer_grains` grains added outside width x height, for any packing
+    (taichigran.geometry.layer: the lattice continued, or the packing's own mirror images):
+    gamma = layer_damping sqrt(Kn/m) (d/L)^layer_power, then the matched dashpot.
     free: nothing."""
     kind: str = "rigid"
     dashpot: str = "matched"           # matched: c = sqrt(Kn m) with the disk mass; eq11: as printed
@@ -277,9 +278,6 @@ def _boundary(raw, where, packing: Packing) -> Boundary:
         for key in ("layer_grains", "layer_damping", "layer_power"):
             if key in t.raw:
                 t.fail(key, f"applies to kind = \"layer\" only (kind is {boundary.kind!r})")
-    elif packing.kind != "hexagonal":
-        t.fail("kind", f'"layer" continues a triangular lattice: needs [packing] kind = "hexagonal", '
-                       f"got {packing.kind!r}")
     elif boundary.layer_grains is not None and boundary.layer_grains > 400:
         t.fail("layer_grains", f"must be <= 400, got {boundary.layer_grains}")
     return boundary

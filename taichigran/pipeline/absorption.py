@@ -39,13 +39,14 @@ from pathlib import Path
 
 import numpy as np
 
+from taichigran.config import scene as scene_mod
 from taichigran.config.scene import Material
 from taichigran.errors import UserError
 from taichigran.geometry.strip import FACES, TABLE1, Strip, face_geometry, grains, plane_wave, strip
 from taichigran.io.atomic import save_json, save_text
 from taichigran.physics import absorber, lattice
 from taichigran.physics.lattice import WAVES
-from taichigran.pipeline.receiver1 import receiver1
+from taichigran.pipeline.receiver1 import receiver1, receiver1_scene
 from taichigran.progress import Progress
 from taichigran.simulation.reference import integrate
 from taichigran.viz.absorption_plot import absorption_figure
@@ -345,3 +346,30 @@ def format_result(result: dict) -> str:
                              f"{1 - v['absorbed_energy']:.2e} of the rigid box's), amplitude "
                              f"{100 * v['absorbed_amplitude']:.4f} %  ({v['grains']} grains)")
     return "\n".join(lines)
+
+
+def measure_packing(scene_name: str, *, frequencies=None, duration: float = 60e-6, layer_grains=None,
+                    out: Path = Path("media"), json_path: Path | None = None,
+                    progress: bool = True) -> tuple[str, list]:
+    """Receiver 1 in the packing of a scene (`receiver1_scene`) at each frequency (default 200 and
+    400 kHz), 7 mm from the source (at most 0.3 of the packing's smaller side), for the dashpots and
+    layers of 20, 30 and the default grains (or `layer_grains`); written to OUT/absorption_<scene>.json.
+    Returns the table as text and the paths written."""
+    scene = scene_mod.load(scene_name)
+    distance = min(7e-3, 0.3 * min(scene.packing.width, scene.packing.height))
+    layers = (layer_grains,) if layer_grains else (20, 30, None)
+    report = Progress("absorption", progress)
+    results = []
+    for f in frequencies or (200e3, 400e3):
+        report.say(f"Receiver 1 in {scene.name} ({scene.packing.kind}), {f / 1e3:g} kHz, {duration * 1e6:g} us")
+        results.append(receiver1_scene(scene, f, duration=duration, distance=distance, layers=layers))
+    path = save_json(json_path or out / f"absorption_{scene.name}.json", {"receiver1": results})
+    lines = [f"Receiver 1 ({results[0]['distance'] * 1e3:g} mm from the source at the centre of "
+             f"{scene.name}'s {scene.packing.kind} packing, {duration * 1e6:g} us): energy absorbed "
+             "against the rigid box, the reference its undamped continuation"]
+    for r in results:
+        cells = [f"{name} {100 * v['absorbed_energy']:.4f} % (reflected {1 - v['absorbed_energy']:.1e}, "
+                 f"{v['grains']} grains)"
+                 for name, v in r["kinds"].items() if name != "rigid"]
+        lines.append(f"  {r['frequency'] / 1e3:g} kHz: " + "; ".join(cells))
+    return "\n".join(lines), [path]

@@ -5,6 +5,7 @@ verb. Units SI.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ from taichigran.config import scene as scene_mod
 from taichigran.config.scene import Run
 from taichigran.geometry.strip import TABLE1, grains
 from taichigran.physics import lattice
-from taichigran.pipeline.run_scene import simulate
+from taichigran.pipeline.run_scene import build_model, simulate
 
 
 def _receiver_trace(kind: str, dashpot: str, *, size: float, distance: float, duration: float, dt: float,
@@ -71,4 +72,64 @@ def receiver1(kinds=("rigid", "absorbing", "eq11", "layer"), *, size: float = 40
             r["absorbed_energy"] = 1 - r["reflected_energy"] / e_rigid
             r["absorbed_amplitude"] = 1 - float(np.max(np.abs(refl[kk]))) / a_rigid
     out["direct_energy"] = float(np.sum(ref ** 2))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Any packing: the scene's own region, its layer, and its continuation as the reference
+
+SCENE_DT_SAFETY = 0.5       # one step for all runs, of the rigid model's critical step
+
+
+def _raw(scene, kind: str, frequency: float, duration: float, distance: float, dt=None, layer=None) -> dict:
+    """The scene table of a Receiver 1 run in `scene`'s material and packing under boundary `kind`:
+    the source at the packing's centre, the receiver `distance` to its +x."""
+    p = scene.packing
+    c = (p.width / 2, p.height / 2)
+    return {"name": f"receiver1-{scene.name}-{kind}", "material": dataclasses.asdict(scene.material),
+            "packing": {key: v for key, v in dataclasses.asdict(p).items() if v is not None},
+            "boundary": {"kind": kind, **{key: v for key, v in (layer or {}).items() if v is not None}},
+            "source": {"frequency": frequency, "position": list(c)},
+            "receivers": [{"position": [c[0] + distance, c[1]]}],
+            "run": {"duration": duration, **({"time_step": dt} if dt else {})},
+            "output": {"frame_interval": 0.0}}
+
+
+def _scene_run(raw: dict, progress: bool):
+    """Receiver 1's trace (m/s) and the model's grain count."""
+    sim = simulate(scene_mod.parse(raw, where=raw["name"]), progress=progress, threads=1)
+    return sim.result.traces[0], sim.model.n
+
+
+def receiver1_scene(scene, frequency: float, *, duration: float = 60e-6, distance: float = 7e-3,
+                    layers=(None,), progress: bool = False) -> dict:
+    """Receiver 1 in the packing of `scene` (any kind; its [material] and [packing] tables): a
+    `frequency` Ricker source at the packing's centre, the receiver `distance` to its +x, `duration`
+    long, one time step for every run (SCENE_DT_SAFETY of the rigid model's critical step). The
+    reference is the region continued by the band a layer adds (`geometry.layer`: the lattice, or the
+    packing's mirror images), undamped and so deep that nothing returns within `duration`. Absorbed,
+    for the dashpots (`absorbing`) and a layer of each thickness in `layers` (None: the default for
+    `frequency`), as in `receiver1`:
+        energy:    1 - sum |v(kind) - v(ref)|^2 / sum |v(rigid) - v(ref)|^2;  amplitude likewise, by peaks."""
+    mat, p = scene.material, scene.packing
+    m = lattice.disk_mass(mat.diameter, mat.density, mat.thickness)
+    rigid = build_model(scene_mod.parse(_raw(scene, "rigid", frequency, duration, distance), where="dt"))
+    dt = SCENE_DT_SAFETY * 2 / rigid.omega_max()
+    # nothing back in time: 2 (half the region + band) - distance > 1.05 vP(Eq. 10) duration; rows of
+    # the lattice are 0.87 D apart
+    reach = 1.05 * lattice.eq10_speeds(mat.diameter, mat.normal_stiffness, m)[0] * duration
+    deep = int(math.ceil(((reach + distance) / 2 - min(p.width, p.height) / 2) / (0.85 * mat.diameter))) + 5
+    run = lambda kind, layer=None: _scene_run(_raw(scene, kind, frequency, duration, distance, dt, layer), progress)
+    ref, n_ref = run("layer", {"layer_grains": max(deep, 5), "layer_damping": 0.0})
+    runs = {"rigid": run("rigid"), "absorbing": run("absorbing")}
+    for g in layers:
+        runs[f"layer {g or 'default'}"] = run("layer", {"layer_grains": g})
+    e_rigid = float(np.sum((runs["rigid"][0] - ref) ** 2))
+    a_rigid = float(np.max(np.abs(runs["rigid"][0] - ref)))
+    out = {"scene": scene.name, "packing": p.kind, "frequency": frequency, "duration": duration,
+           "distance": distance, "dt": dt, "reference_grains": n_ref, "kinds": {}}
+    for name, (trace, n) in runs.items():
+        refl = trace - ref
+        out["kinds"][name] = {"grains": n, "absorbed_energy": 1 - float(np.sum(refl ** 2)) / e_rigid,
+                              "absorbed_amplitude": 1 - float(np.max(np.abs(refl))) / a_rigid}
     return out
