@@ -197,3 +197,15 @@ def test_a_pick_window_past_the_record_gives_no_speed():
                               run={"duration": 20e-6}))
     vp = sim.summary["measured"]["vp"]
     assert vp is None or vp <= 1.02 * sim.summary["theory"]["vp_eq10"]
+
+
+def test_summary_reports_the_highest_frequency_with_shear_springs():
+    """summary.json's lattice theory: f_max and the critical step of the rotating lattice (772 kHz
+    at Ks = 1e9 N/m), not of the normal springs alone (668.6 kHz); the 12 x 8 mm box's own step is
+    at most 1 % longer (its edge grains spin more freely)."""
+    sim = simulate(make_scene(material={"shear_stiffness": 1e9}, run={"duration": 2e-6}))
+    th, m = sim.summary["theory"], sim.summary["grain_mass"]
+    assert th["f_max_lattice"] == pytest.approx(theory.omega_max(3e9, m, 1e9) / (2 * math.pi), rel=1e-12)
+    assert th["f_max_lattice"] == pytest.approx(772.1e3, rel=1e-3)
+    assert sim.summary["dt_critical_lattice_theory"] == pytest.approx(1 / (math.pi * th["f_max_lattice"]))
+    assert 1 <= sim.summary["dt_critical"] / sim.summary["dt_critical_lattice_theory"] < 1.01

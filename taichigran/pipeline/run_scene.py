@@ -260,14 +260,15 @@ def _summary(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict:
         "source_grain": int(model.source_id), "source_xy": packing.xy[model.source_id].tolist(),
         "receiver_grains": model.receiver_ids.tolist(),
         "dt": dt, "dt_critical": dt_crit,
-        "dt_critical_lattice_theory": theory.critical_dt(mat.normal_stiffness, m0),
+        "dt_critical_lattice_theory": theory.critical_dt(mat.normal_stiffness, m0, mat.shear_stiffness),
         "dt_safety": scene.run.dt_safety, "steps": steps, "duration_simulated": steps * dt,
         "time_dispersion": _time_dispersion_summary(model, solver, result),
         "theory": theory_speeds,
         "measured": measured,
         "energy": energy_balance(result.energy),
         "contacts_opened": {"contact_steps": result.opened_contact_steps,
-                            "note": "contact law only: steps x contacts stretched past their overlap"},
+                            "note": "contact law only: steps x contacts (each once, walls included) "
+                                    "stretched past their overlap"},
         "max_displacement_over_diameter": result.max_displacement / mat.diameter,
         "model_choices": _model_choices(scene, model, result),
     }
@@ -305,7 +306,7 @@ def lattice_theory(scene, m0: float, dt: float) -> dict:
         "vp_group_source_frequency_with_dt": gp_dt["group"],
         "vp_phase_source_frequency": gp["phase"], "vs_phase_source_frequency": gs["phase"],
         "direction_deg": math.degrees(theta),
-        "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0) / (2 * math.pi),
+        "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0, mat.shear_stiffness) / (2 * math.pi),
     })
 
 
