@@ -68,3 +68,23 @@ def test_tabulated_green_function_is_eq2_without_conversion():
     assert green.cumulative(7e-3, 0.5 * 7e-3 / v, l, v) == 0.0
     with pytest.raises(ValueError, match="outside the elastic table"):
         green.cumulative(7e-3, 1e-3, l, v)
+
+
+def test_fit_recovers_l_from_synthetic_elastic_envelopes():
+    """Envelopes of the elastic RTE (P-S conversion 0.3, v_P / v_S = sqrt 3, a point-force source) at
+    7 mm from one Monte Carlo table, fitted with an independent table (another seed) through
+    inversion.fit's `green`: l back within 3 %. The scalar Eq. 2 fitted to the same envelope comes
+    out more than 10 % low: the late S energy read as multiple scattering."""
+    from taichigran.analysis import inversion
+
+    l, v, r, dt = 1.4e-3, 958.0, 7e-3, 0.25e-6
+    t = np.arange(0, 60e-6, dt)
+    data = mc.ElasticGreen(k=math.sqrt(3), p_ps=0.3, n_particles=60_000, seed=1, tau_max=45.0)
+    model = mc.ElasticGreen(k=math.sqrt(3), p_ps=0.3, n_particles=60_000, seed=2, tau_max=45.0)
+    energy = np.maximum(np.diff(data.cumulative(r, np.concatenate([[0.0], t + dt / 2]), l, v)) / dt, 0.0)
+    f = inversion.fit(t, energy, velocity=v, distance=r, smoothing=7.5e-6, green=model)
+    assert f.ok and f.mean_free_path == pytest.approx(l, rel=0.03)
+    scalar = inversion.fit(t, energy, velocity=v, distance=r, smoothing=7.5e-6)
+    assert scalar.mean_free_path < 0.9 * l
+    with pytest.raises(ValueError, match="free space only"):
+        inversion.fit(t, energy, velocity=v, distance=r, green=model, fit_absorption=True)

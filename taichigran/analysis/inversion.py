@@ -103,7 +103,7 @@ class _Interval:
 
 def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=None, window=None,
         smoothing=None, fit_absorption=False, reflectivity=1.0, bounds=None, common_source=True,
-        confidence=0.95) -> Fit:
+        confidence=0.95, green=None) -> Fit:
     """Invert energy envelopes for the scattering mean free path with Eq. 2.
 
     t [nt] (s, uniform spacing dt); energy [nt] or [n_traces, nt] (any unit: the source strength W
@@ -132,7 +132,14 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     interval_open, poorly_constrained (interval wider than a factor 2), multiple_minima,
     negative_absorption; with a fitted velocity also velocity_fitted, velocity_at_bound (no result),
     velocity_unconstrained.
+
+    green: another transport model in place of Eq. 2 (issue 16: `transport_mc.ElasticGreen`, the
+    elastic RTE tabulated; l is then its P mean free path, velocity its P velocity), in free space,
+    without absorption; its `bounds(distances, velocity, t_max)` gives the default search bounds.
     """
+    if green is not None and (fit_absorption or box is not None or np.ndim(velocity) == 1):
+        raise ValueError("a tabulated transport model fits l in free space only (no absorption, box or "
+                         "fitted velocity)")
     t, E, dt = check_samples(t, energy)
     if np.ndim(velocity) == 1 or isinstance(velocity, tuple):
         return _fit_velocity(t, E, tuple(float(x) for x in velocity), distance=distance, source=source,
@@ -148,8 +155,11 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
     n_linear = (1 if common_source else E.shape[0]) + int(bool(fit_absorption))
     tf, y, warn = fit_samples(t, E, dt, n_smooth, direct.max() / v, window, n_linear)
     # 2. the problem: log misfit with the linear unknowns projected out
-    prob = Misfit(tf, dt, n_smooth, y, geo, v, fit_absorption, common_source)
+    prob = Misfit(tf, dt, n_smooth, y, geo, v, fit_absorption, common_source,
+                  cumulative=None if green is None else green.cumulative)
     # 3. l: scan and bounded search over ln l
+    if bounds is None and green is not None:
+        bounds = green.bounds(direct, v, float(prob.edges[0][-1]))
     if bounds is None:
         bounds = (1e-3 * direct.min(), 1e2 * max(direct.max(), v * (tf[-1] - tf[0])))
     scan = _search(prob, bounds, fit_absorption)

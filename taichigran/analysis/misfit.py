@@ -142,8 +142,12 @@ class Misfit:
     columns of A; Q spans them, so r - Q Q^T r is the residual with them solved (variable projection).
     """
 
-    def __init__(self, t_fit, dt, n_smooth, y, geometry, velocity, fit_absorption, common_source):
+    def __init__(self, t_fit, dt, n_smooth, y, geometry, velocity, fit_absorption, common_source,
+                 cumulative=None):
         self.t = t_fit                  # [n] s
+        # int_0^t G dt' of the transport model (s/m^2): Eq. 2's closed form, or a tabulated one with
+        # the same signature (transport_mc.ElasticGreen.cumulative)
+        self.cumulative = cumulative or cumulative_energy
         self.dt = dt
         self.n_smooth = n_smooth
         self.y = y                      # [n_traces, n] log data
@@ -191,7 +195,7 @@ class Misfit:
             for i in range(0, d.size, chunk):
                 dd = d[i:i + chunk, None]
                 if b0 == 0:
-                    acc += w[i:i + chunk] @ cumulative_energy(dd, edges[None, :], l, self.v)
+                    acc += w[i:i + chunk] @ self.cumulative(dd, edges[None, :], l, self.v)
                 else:
                     cells = window_energy_gl(dd, edges[None, :-1], edges[None, 1:], l, self.v, b0, points=8)
                     acc[1:] += w[i:i + chunk] @ np.cumsum(cells, axis=1)

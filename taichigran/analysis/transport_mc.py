@@ -196,6 +196,16 @@ class ElasticGreen:
         self.log_tau = np.log(tau)
         self.table = cum                    # [n_rho, n_tau], dimensionless
 
+    def bounds(self, distances, v, t_max):
+        """Search bounds (m) for l where the table holds: r / l within its rho range for every
+        distance (m) and v t_max / l below its last tau."""
+        d = np.asarray(distances, float)
+        lo = max(d.max() / math.exp(self.log_rho[-1]), v * t_max / math.exp(self.log_tau[-1])) * 1.001
+        hi = d.min() / math.exp(self.log_rho[0]) * 0.999
+        if not lo < hi:
+            raise ValueError("the elastic table does not reach these distances and times")
+        return (lo, hi)
+
     def scattered(self, rho, tau):
         """Dimensionless cumulative scattered energy C(rho, tau) (arrays broadcast)."""
         lr, lt = np.broadcast_arrays(np.log(np.asarray(rho, float)),
