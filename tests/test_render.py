@@ -331,3 +331,12 @@ def test_size_beyond_the_rasteriser_is_refused(tmp_path):
     assert sorted(p.name for p in run.iterdir()) == before
     with pytest.raises(UserError, match=str(MAX_SIZE)):
         Raster(*lattice()[:2], size=MAX_SIZE + 1)
+
+
+def test_a_run_without_frames_says_so(tmp_path, capsys):
+    """A finished run with frame_interval = 0 has traces but no frames.npz: not 'a finished run folder?'."""
+    run, _ = make_run(tmp_path / "r", nf=2)
+    (run / "frames.npz").unlink()
+    assert cli.main(["render", str(run), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "saved no frames" in err and "frame_interval" in err

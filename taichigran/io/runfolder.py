@@ -152,6 +152,9 @@ def load_npz(path, keys) -> dict:
 def load_frames(run_dir) -> dict:
     """frames.npz of ``run_dir``, checked for consistent shapes."""
     path = Path(run_dir) / "frames.npz"
+    if not path.exists() and (path.parent / "traces.npz").is_file():
+        raise UserError(f"{path.parent}: the run saved no frames ([output] frame_interval = 0), so there is "
+                        "nothing to draw; run its scene again with --set output.frame_interval=1e-6")
     f = load_npz(path, FRAME_KEYS)
     nf, n = len(f["t"]), len(f["xy"])
     want = {"velocity": (nf, n, 2), "displacement": (nf, n, 2), "xy": (n, 2), "radius": (n,),
