@@ -337,9 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = build_parser().parse_args(argv)
         return int(args.func(args) or 0)
     except UserError as err:
         print(f"taichigran: error: {err}", file=sys.stderr)

@@ -1,6 +1,7 @@
 """Sweeps (taichigran.config.sweep, taichigran.pipeline.sweep): bad files fail in one line, resuming
 skips finished points, the local process pool and a local Dask cluster give the same table."""
 import json
+import time
 
 import pytest
 
@@ -78,6 +79,12 @@ def _mtimes(out):
     return {p.parent.name: p.stat().st_mtime_ns for p in (out / "points").glob("*/summary.json")}
 
 
+def _results(result):
+    """The rows without the column that says what this sweep did with each point, and that column."""
+    rows = [{k: v for k, v in r.items() if k != "action"} for r in result["rows"]]
+    return rows, {r["point"]: r["action"] for r in result["rows"]}
+
+
 def test_sweep_resumes_without_rerunning_finished_points(tmp_path):
     path = write_sweep(tmp_path)
     out = tmp_path / "out"
@@ -91,7 +98,8 @@ def test_sweep_resumes_without_rerunning_finished_points(tmp_path):
 
     again = sweep_mod.run_sweep(path, workers=0, progress=False)
     assert again["ran"] == 0 and again["skipped"] == 2 and _mtimes(out) == before
-    assert again["rows"] == first["rows"]
+    assert _results(again)[0] == _results(first)[0]
+    assert set(_results(first)[1].values()) == {"ran"} and set(_results(again)[1].values()) == {"kept"}
 
     # an interrupted point: its fit missing (only the fit is redone), another point gone entirely
     labels = sorted(before)
@@ -103,7 +111,8 @@ def test_sweep_resumes_without_rerunning_finished_points(tmp_path):
     after = _mtimes(out)
     assert after[labels[0]] == before[labels[0]]          # not simulated again
     assert after[labels[1]] != before[labels[1]]
-    assert third["rows"] == first["rows"]
+    assert _results(third)[0] == _results(first)[0]
+    assert _results(third)[1] == {labels[0]: "fitted", labels[1]: "ran"}
 
 
 def test_process_pool_and_dask_give_the_same_table(tmp_path):
@@ -129,3 +138,61 @@ def test_a_failing_point_is_reported_and_the_others_go_on(tmp_path, capsys):
     status = {r["point"]: r["status"] for r in table["rows"]}
     assert status == {"000_dt_safety=0.5": "done", "001_dt_safety=1.3": "missing"}
     assert any("failed" in n for n in table["notes"])
+
+
+def test_an_edited_sweep_file_reruns_the_points_it_changes(tmp_path, monkeypatch):
+    """A point is finished only for the resolved scene and code version it ran (issue 11, item 1)."""
+    path = write_sweep(tmp_path, extra="fit = false\n[set]\n\"run.duration\" = 12e-6")
+    out = tmp_path / "out"
+    first = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert first["ran"] == 2 and not first.get("rerun")
+    path.write_text(path.read_text().replace("12e-6", "14e-6"))         # the [set] edited
+    second = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert second["ran"] == 2 and second["skipped"] == 0      # before issue 11: 0 run, 2 "finished"
+    assert len(second["rerun"]) == 2
+    for p in (out / "points").glob("*/summary.json"):
+        assert json.loads(p.read_text())["scene"]["run"]["duration"] == 14e-6
+    table = json.loads((out / "table.json").read_text())
+    assert {r["action"] for r in table["rows"]} == {"rerun"} and table["rerun"] == second["rerun"]
+    assert sweep_mod.run_sweep(path, workers=0, progress=False)["skipped"] == 2   # unchanged: kept
+    (tmp_path / "tiny.toml").write_text(SCENE.replace("seed = 1", "seed = 2"))     # the base scene edited
+    assert len(sweep_mod.run_sweep(path, workers=0, progress=False)["rerun"]) == 2
+    label = first["rows"][0]["point"]
+    (out / "points" / label / "point.json").unlink()          # a point from before the record: not trusted
+    again = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert again["rerun"] == [label] and again["skipped"] == 1
+    monkeypatch.setattr(sweep_mod, "__version__", "0.0.0-other")                  # another code version
+    assert len(sweep_mod.run_sweep(path, workers=0, progress=False)["rerun"]) == 2
+
+
+def test_an_unreachable_scheduler_fails_in_seconds_and_writes_nothing(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    path = write_sweep(tmp_path)
+    t0 = time.monotonic()
+    assert main(["sweep", str(path), "--scheduler", "tcp://127.0.0.1:1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tcp://127.0.0.1:1" in err[0] and "Traceback" not in err[0], err
+    assert time.monotonic() - t0 < sweep_mod.CONNECT_TIMEOUT + 10
+    assert not (tmp_path / "out").exists()               # before issue 11: a folder with sweep.json
+
+
+@pytest.mark.parametrize("what, needle", [("out is a file", "is a file, not a folder"),
+                                          ("out under a file", "is a file, so no folder"),
+                                          ("binary sweep file", "not a text file"),
+                                          ("sweep file is a folder", "is a folder, not a sweep file")])
+def test_sweep_path_mistakes_fail_in_one_line_before_anything_runs(tmp_path, capsys, what, needle):
+    path = write_sweep(tmp_path)
+    (tmp_path / "file").write_text("x")
+    args = ["sweep", str(path), "--workers", "0", "--quiet"]
+    if what == "out is a file":
+        args += ["--out", str(tmp_path / "file")]
+    elif what == "out under a file":
+        args += ["--out", str(tmp_path / "file" / "sweep")]
+    elif what == "binary sweep file":
+        path.write_bytes(bytes(range(256)))
+    else:
+        args[1] = str(tmp_path)
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0], err
+    assert not (tmp_path / "out").exists() and (tmp_path / "file").read_text() == "x"

@@ -48,6 +48,8 @@ def load(path) -> Sweep:
     """Read and check a sweep file: every point's scene is parsed, so a bad key or value fails here, in
     one line, before anything runs."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, not a sweep file (a TOML file with scene and [grid])")
     if not path.is_file():
         raise UserError(f"{path}: no such sweep file")
     raw, where = read_toml(path), str(path)

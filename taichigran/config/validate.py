@@ -25,8 +25,13 @@ def read_toml(path: Path) -> dict:
         return tomllib.loads(Path(path).read_text())
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{path}: not a valid TOML file ({err})") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise UserError(f"{path}: cannot be read ({err})") from None
+    except UnicodeDecodeError as err:
+        raise UserError(f"{path}: not a text file (TOML is UTF-8 text; byte {err.object[err.start]:#04x} at "
+                        f"offset {err.start} is not)") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: is a folder, not a TOML file") from None
+    except OSError as err:
+        raise UserError(f"{path}: cannot be read ({err.strerror or err})") from None
 
 
 def parse_overrides(items) -> dict:

@@ -4,7 +4,7 @@ series per source frequency (and per other non-packing grid key). The joint fit 
 is drawn where the table has one, else each group. Points whose interval is open or wider than x10 are
 drawn as open markers, their bars cut at 10 l.
 
-Input: the rows of ``pipeline.sweep.collect`` (``porosity``, ``mean_coordination``, ``group``,
+Input: the rows of ``pipeline.sweep_table.collect`` (``porosity``, ``mean_coordination``, ``group``,
 ``mean_free_path``, ``l_low``, ``l_high`` in m, ``flags``, the grid keys).
 """
 from __future__ import annotations

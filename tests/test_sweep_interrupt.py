@@ -1,0 +1,117 @@
+"""A sweep stops when asked (issue 11, item 2): Ctrl-C (SIGINT to the process group) ends its worker
+processes within seconds and keeps the finished points, and a rerun resumes; the workers never outlive
+their parent (kill -9). Real `python -m taichigran sweep` processes on tiny points."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from taichigran.pipeline import sweep as sweep_mod
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="reads process states from /proc")
+
+SCENE = """
+name = "tiny"
+[packing]
+width = 7.0e-3
+height = 7.0e-3
+[boundary]
+kind = "absorbing"
+[source]
+position = [3.5e-3, 3.5e-3]
+[[receivers]]
+position = [5.0e-3, 3.5e-3]
+[output]
+frame_interval = 0.0
+"""
+POINTS = 6
+
+
+def start_sweep(tmp_path):
+    """`sweep --workers 2` of POINTS tiny points (no fit), in a process group of its own."""
+    (tmp_path / "tiny.toml").write_text(SCENE)
+    durations = ", ".join(f"{12 + k}e-6" for k in range(POINTS))
+    path = tmp_path / "s.toml"
+    path.write_text(f'scene = "tiny.toml"\nout = "{tmp_path / "out"}"\nfit = false\n'
+                    f'[grid]\n"run.duration" = [{durations}]\n')
+    env = dict(os.environ, TAICHIGRAN_CACHE=str(tmp_path / "cache"))
+    proc = subprocess.Popen([sys.executable, "-m", "taichigran", "sweep", str(path), "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    return proc, path, tmp_path / "out"
+
+
+def processes(**match) -> list[int]:
+    """Live (not zombie) processes whose ppid or pgrp is as given."""
+    found = []
+    for d in Path("/proc").iterdir():
+        try:
+            state, ppid, pgrp = (d / "stat").read_text().rsplit(")", 1)[1].split()[:3]
+        except (OSError, ValueError):
+            continue
+        fields = {"ppid": int(ppid), "pgrp": int(pgrp)}
+        if state != "Z" and all(fields[k] == v for k, v in match.items()):
+            found.append(int(d.name))
+    return found
+
+
+def wait_for(condition, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.1)
+    return condition()
+
+
+def summaries(out: Path) -> dict:
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "points").glob("*/summary.json")}
+
+
+def end_group(pgid: int) -> None:
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+def test_ctrl_c_stops_the_workers_and_a_rerun_resumes(tmp_path, monkeypatch):
+    proc, path, out = start_sweep(tmp_path)
+    try:
+        assert wait_for(lambda: summaries(out), 180), "no point finished"
+        os.killpg(proc.pid, signal.SIGINT)                       # Ctrl-C in the terminal
+        try:
+            _, err = proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the sweep still runs 15 s after Ctrl-C")
+        assert proc.returncode == 130 and "Traceback" not in err, err
+        assert wait_for(lambda: not processes(pgrp=proc.pid), 5), "worker processes outlived Ctrl-C"
+    finally:
+        end_group(proc.pid)
+    done = summaries(out)
+    assert 1 <= len(done) < POINTS, "the workers ran every remaining point after Ctrl-C"
+    monkeypatch.setenv("TAICHIGRAN_CACHE", str(tmp_path / "cache"))
+    again = sweep_mod.run_sweep(path, workers=0, progress=False)           # the rerun resumes
+    assert again["skipped"] + again["ran"] == POINTS and again["ran"] >= POINTS - len(done)
+    assert again["skipped"] >= 1 and not again["failed"]
+    kept = [r["point"] for r in json.loads((out / "table.json").read_text())["rows"] if r["action"] == "kept"]
+    assert {k: summaries(out)[k] for k in kept} == {k: done[k] for k in kept}   # not run again
+
+
+def test_the_workers_exit_when_the_parent_is_killed(tmp_path):
+    proc, _, out = start_sweep(tmp_path)
+    try:
+        assert wait_for(lambda: summaries(out), 180), "no point finished"
+        workers = processes(ppid=proc.pid)
+        assert len(workers) >= 2
+        os.kill(proc.pid, signal.SIGKILL)                        # the parent alone dies (OOM, kill -9)
+        proc.wait()
+        alive = lambda: [p for p in workers if p in processes(pgrp=proc.pid)]
+        assert wait_for(lambda: not alive(), 10), f"workers {alive()} outlived their parent"
+    finally:
+        end_group(proc.pid)
