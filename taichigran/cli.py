@@ -307,10 +307,20 @@ def add_bench(sub):
     p.add_argument("--json", type=Path, default=Path("media/bench.json"), help="figures as JSON")
     p.add_argument("--chart", type=Path, default=Path("media/speed_accuracy.png"))
     p.add_argument("--skip", nargs="*", default=[], choices=["throughput", "accuracy", "scenes"])
+    p.add_argument("--frontier", metavar="SCENE", help="instead: trace and envelope error of SCENE against "
+                   "the time-continuous answer, plain and with [run] time_dispersion = \"correct\", per "
+                   "dt_safety (a Markdown table; docs/time_dispersion.md)")
+    p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                   help="with --frontier: override a scene key (repeatable)")
     p.set_defaults(func=bench_verb)
 
 
 def bench_verb(args) -> int:
+    if args.frontier:
+        rows = bench.frontier(args.frontier, parse_overrides(args.set),
+                              progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+        print(bench.frontier_table(rows))
+        return 0
     text = bench.bench_to_files(quick=args.quick, arch=args.arch, skip=args.skip, json_path=args.json,
                                 chart_path=args.chart)
     print(text)

@@ -164,3 +164,13 @@ def test_scene_key():
     assert make_scene().run.time_dispersion in ("none", "correct")
     with pytest.raises(UserError, match=r"\[run\] time_dispersion: must be one of correct, none"):
         make_scene(run={"time_dispersion": "yes"})
+
+
+def test_dtft_at_any_frequency_is_the_direct_sum():
+    rng = np.random.default_rng(1)
+    dt = 1e-7
+    for nt in (5, 64, 999):
+        x = rng.standard_normal((2, nt))
+        w = rng.uniform(-math.pi / dt, 3 * math.pi / dt, 300)
+        direct = dt * np.exp(-1j * np.outer(w, dt / 2 + np.arange(nt) * dt)) @ x.T
+        assert np.max(abs(td.dtft(x, dt, w, t0=dt / 2) - direct.T)) < 1e-9 * np.max(abs(direct))

@@ -61,24 +61,28 @@ def smooth_step(x):
     return a / (a + b)
 
 
-def dtft(x: np.ndarray, dt: float, omega: np.ndarray, t0: float = 0.0) -> np.ndarray:
-    """X(w) = dt sum_n x_n exp(-i w (t0 + n dt)) at any frequencies w [K] for x [..., nt] (exact):
-    exp(-i w (b B + j) dt) = outer[b] inner[j] over blocks of B samples makes the sum a matrix product."""
+def dtft(x: np.ndarray, dt: float, omega: np.ndarray, t0: float = 0.0, spread: int = 10) -> np.ndarray:
+    """X(w) = dt sum_n x_n exp(-i w (t0 + n dt)) at any frequencies w [K] for x [..., nt], by Gaussian
+    gridding (Greengard & Lee 2004, SIAM Rev. 46, 443-454): with m = n - nt/2, sum_m x_m e^{-i m th} =
+    sum_m (x_m e^{tau m^2}) e^{-tau m^2} e^{-i m th}, and e^{-tau m^2} is the Fourier series of a
+    Gaussian of th; so X is the FFT of the deconvolved samples on a twice finer grid of th = w dt,
+    smoothed by that Gaussian over 2 `spread` grid points about each w. Relative error about 1e-10."""
     x = np.asarray(x, float)
-    lead, nt = x.shape[:-1], x.shape[-1]
-    block = max(math.isqrt(nt), 1)
-    nb = -(-nt // block)
-    xb = np.zeros((math.prod(lead), nb * block))
-    xb[:, :nt] = x.reshape(-1, nt)
-    xb = xb.reshape(-1, nb, block)
-    out = np.empty((xb.shape[0], len(omega)), complex)
-    chunk = max(2 ** 22 // (xb.shape[0] * nb), 1)            # bound the [C, nb, K] intermediate
-    for k in range(0, len(omega), chunk):
-        w = omega[k:k + chunk]
-        inner = np.exp(-1j * np.outer(np.arange(block) * dt, w))              # [B, K]
-        outer = np.exp(-1j * np.outer(np.arange(nb) * block * dt + t0, w))    # [nb, K]
-        out[:, k:k + chunk] = np.einsum("cbk,bk->ck", xb @ inner, outer)
-    return dt * out.reshape(lead + (len(omega),))
+    nt = x.shape[-1]
+    half, size = nt // 2, _fft_size(2 * nt)
+    ratio = size / nt
+    tau = math.pi * spread / (nt ** 2 * ratio * (ratio - 0.5))
+    grid = np.fft.fft(x * np.exp(tau * (np.arange(nt) - half) ** 2), size)
+    grid *= np.exp(2j * np.pi * half * np.arange(size) / size)
+    theta = np.mod(np.asarray(omega, float) * dt, 2 * np.pi)
+    near = np.floor(theta * size / (2 * np.pi)).astype(np.int64)[:, None] + np.arange(1 - spread, spread + 1)
+    weight = np.exp(-(theta[:, None] - 2 * np.pi * near / size) ** 2 / (4 * tau))
+    near = np.mod(near, size)
+    out = np.zeros(x.shape[:-1] + (len(theta),), complex)
+    for k in range(2 * spread):
+        out += grid[..., near[:, k]] * weight[:, k]
+    scale = dt * math.pi / (size * math.sqrt(math.pi * tau))
+    return scale * out * np.exp(-1j * (theta * half + np.asarray(omega, float) * t0))
 
 
 @dataclass(frozen=True)

@@ -5,10 +5,11 @@
    its forces gathered as the kernels gather them), all in one run so that the ratios hold on a noisy
    machine; with the fraction of the memory-bandwidth bound (bytes a grain-step must move / a large
    copy's bandwidth).
-2. Accuracy of the same step: receiver-trace error against a reference (f64, dt_safety 0.02) and the
-   error of the measured wave speed against the lattice's dispersion relation, for dt_safety 0.05 ...
-   0.95 in f32 and f64; charted as wall time per simulated microsecond against trace error
-   (`viz.bench_chart`).
+2. Accuracy of the same step: receiver-trace and envelope error against the time-continuous answer
+   (Richardson's extrapolation of two plain f64 runs at dt_safety 0.01 and 0.005) and the error of the
+   measured wave speed against the lattice's dispersion relation, for dt_safety 0.05 ... 0.95, plain and
+   with the time-dispersion correction, at 1e4 and 1e5 grains; charted as wall time per simulated
+   microsecond against trace and envelope error (`viz.bench_chart`).
 3. The bundled scenes end to end (`python -m taichigran scene`), cold and with Taichi's kernel cache
    warm, split by phase.
 """
@@ -31,7 +32,6 @@ from taichigran.config import scene as scene_mod
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.io.atomic import save_json
-from taichigran.physics import lattice as theory
 from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation import reference
@@ -45,13 +45,14 @@ F0 = scene_mod.Source().frequency       # Hz, the default source's centre freque
 
 
 def lattice_scene(width, height, *, precision="f32", boundary="free", frequency=F0, dt_safety=0.5,
-                  duration=20e-6, receivers=None, arch="cpu", energy_samples=200):
+                  duration=20e-6, receivers=None, arch="cpu", energy_samples=200, time_dispersion="none"):
     cx, cy = width / 2, height / 2
     raw = {"name": "bench", "packing": {"width": width, "height": height},
            "boundary": {"kind": boundary},
            "source": {"frequency": frequency, "position": [cx, cy]},
            "receivers": receivers or [{"position": [cx + 5e-3, cy]}],
-           "run": {"duration": duration, "dt_safety": dt_safety, "precision": precision, "arch": arch},
+           "run": {"duration": duration, "dt_safety": dt_safety, "precision": precision, "arch": arch,
+                   "time_dispersion": time_dispersion},
            "output": {"frame_interval": 0.0, "energy_samples": energy_samples}}
     return scene_mod.parse(raw, where="bench")
 
@@ -166,41 +167,95 @@ def run_throughput(sizes, arch, progress) -> list[dict]:
 # 2. Accuracy
 
 
-REFERENCE_SAFETY = 0.02     # the reference run: f64, dt_safety 0.02
+REFERENCE_SAFETIES = (0.01, 0.005)     # the reference: Richardson's extrapolation of two plain f64 runs
+ACCURACY_GRAINS = (10_000, 100_000)
+FRONTIER_SAFETIES = (0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95)
 
 
-def run_accuracy(safeties, arch, progress) -> list[dict]:
+def run_accuracy(safeties, arch, progress, sizes=ACCURACY_GRAINS) -> list[dict]:
+    """Trace and envelope error against the time-continuous answer and wall time per simulated us,
+    plain and with the time-dispersion correction (docs/time_dispersion.md), for a rigid square lattice
+    of `sizes` grains, a ring of eight receivers at 7 mm, 400 kHz, 30 us; f64, and f32 at the first size."""
+    rows = []
+    for grains in sizes:
+        def scene(safety, precision="f64", mode="none", grains=grains):
+            return square_lattice(grains, precision=precision, boundary="rigid", dt_safety=safety,
+                                  duration=30e-6, arch=arch, energy_samples=4, time_dispersion=mode,
+                                  receivers=[{"ring": {"radius": 7e-3, "count": 8}}])
+
+        truth, ref_error = _reference(scene)
+        progress(f"{grains} grains: reference (Richardson, dt_safety {REFERENCE_SAFETIES}); plain "
+                 f"dt_safety {REFERENCE_SAFETIES[0]} is off it by {ref_error:.1e}")
+        for precision in ("f64", "f32") if grains == sizes[0] else ("f64",):
+            for mode in ("none", "correct"):
+                for safety in safeties:
+                    row = _accuracy_row(simulate(scene(safety, precision, mode)), truth, grains)
+                    rows.append(row | {"reference_error": ref_error})
+                    progress(f"{grains} {precision} {mode} dt_safety {safety:.2f}: trace error "
+                             f"{row['trace_error']:.2e}, envelope error {row['envelope_error']:.2e}, "
+                             f"{row['wall_per_simulated_us'] * 1e3:.3f} ms per simulated us")
+    return rows
+
+
+def _reference(scene):
+    """The time-continuous traces as a spline in t, and how far the plain run at the first reference
+    step is from them: (4 v(dt/2) - v(dt)) / 3 cancels the scheme's dt^2 error term."""
     from scipy.interpolate import CubicSpline
 
-    def scene(safety, precision):
-        return lattice_scene(30e-3, 30e-3, precision=precision, boundary="rigid", dt_safety=safety,
-                             duration=30e-6, arch=arch, energy_samples=4,   # time the steps, not I/O
-                             receivers=[{"ring": {"radius": 7e-3, "count": 8}}])
+    a, b = (simulate(scene(s)).result for s in REFERENCE_SAFETIES)
+    n = min(a.steps, (b.steps + 1) // 2)
+    extrapolated = (4 * b.traces[:, ::2][:, :n] - a.traces[:, :n]) / 3
+    error = np.linalg.norm(a.traces[:, :n] - extrapolated) / np.linalg.norm(extrapolated)
+    return CubicSpline(a.t[:n], extrapolated, axis=1), float(error)
 
-    ref = simulate(scene(REFERENCE_SAFETY, "f64"))
-    spline = CubicSpline(ref.result.t, ref.result.traces, axis=1)
-    m = ref.summary["grain_mass"]
-    group = theory.group_velocity(F0, 0.0, TABLE1.normal_stiffness, m, D, "P")["group"]
+
+def frontier(name: str, overrides: dict | None = None, safeties=FRONTIER_SAFETIES, progress=print) -> list[dict]:
+    """The accuracy rows of `run_accuracy` for a scene file (`bench --frontier rigid.toml`), its own
+    receivers, duration and boundary, plain and corrected at each dt_safety."""
+    def scene(safety, mode="none"):
+        o = {**(overrides or {}), "run.dt_safety": safety, "run.time_dispersion": mode,
+             "output.frame_interval": 0.0, "output.energy_samples": 4}
+        return scene_mod.load(name, o)
+
+    truth, ref_error = _reference(scene)
+    progress(f"{name}: reference (Richardson, dt_safety {REFERENCE_SAFETIES}); plain dt_safety "
+             f"{REFERENCE_SAFETIES[0]} is off it by {ref_error:.1e}")
     rows = []
-    for precision in ("f64", "f32"):
-        for safety in safeties:
-            sim = simulate(scene(safety, precision))
-            r = sim.result
-            truth = spline(r.t)
-            err = np.linalg.norm(r.traces - truth) / np.linalg.norm(truth)
-            env, env_ref = (_energy_envelope(x, r.dt) for x in (r.traces, truth))
-            env_err = np.linalg.norm(env - env_ref) / np.linalg.norm(env_ref)
-            vp = sim.summary["measured"]["vp"]
-            row = {"precision": precision, "dt_safety": safety, "steps": r.steps,
-                   "wall_per_simulated_us": r.wall["time_loop"] / (r.steps * r.dt * 1e6),
-                   "trace_error": float(err), "envelope_error": float(env_err), "vp_measured": vp,
-                   "vp_error_vs_dispersion": vp / group - 1,
-                   "energy_balance_error": sim.summary["energy"]["balance_error_relative"]}
-            progress(f"{precision} dt_safety {safety:.2f}: trace error {err:.2e}, envelope error "
-                     f"{env_err:.2e}, "
-                     f"{row['wall_per_simulated_us'] * 1e3:.2f} ms per simulated us")
-            rows.append(row)
+    for safety in safeties:
+        for mode in ("none", "correct"):
+            sim = simulate(scene(safety, mode))
+            rows.append(_accuracy_row(sim, truth, sim.model.n) | {"reference_error": ref_error})
+            progress(f"dt_safety {safety}, {mode}: trace error {rows[-1]['trace_error']:.2e}")
     return rows
+
+
+def frontier_table(rows: list[dict]) -> str:
+    """The frontier as a Markdown table: one line per dt_safety, plain beside corrected."""
+    lines = ["| dt_safety | steps plain / corrected | trace error plain | corrected | envelope error plain "
+             "| corrected | ms per simulated us plain | corrected |", "|" + "---|" * 8]
+    for p, c in zip(rows[::2], rows[1::2]):
+        lines.append(f"| {p['dt_safety']:g} | {p['steps']} / {c['steps_stepped']} | {p['trace_error']:.2e} | "
+                     f"{c['trace_error']:.2e} | {p['envelope_error']:.2e} | {c['envelope_error']:.2e} | "
+                     f"{p['wall_per_simulated_us'] * 1e3:.3f} | {c['wall_per_simulated_us'] * 1e3:.3f} |")
+    return "\n".join(lines)
+
+
+def _accuracy_row(sim, truth, grains) -> dict:
+    r, scene = sim.result, sim.scene
+    ref = truth(r.t)
+    err = np.linalg.norm(r.traces - ref) / np.linalg.norm(ref)
+    env, env_ref = (_energy_envelope(x, r.dt, scene.source.frequency) for x in (r.traces, ref))
+    group = sim.summary["theory"]["vp_group_source_frequency"]
+    vp = sim.summary["measured"]["vp"]
+    loop = r.wall["time_loop"] + r.wall.get("time_dispersion", 0.0)
+    return {"grains": grains, "precision": scene.run.precision, "time_dispersion": scene.run.time_dispersion,
+            "dt_safety": scene.run.dt_safety, "steps": r.steps,
+            "steps_stepped": sim.summary["time_dispersion"].get("steps_stepped", r.steps),
+            "wall_per_simulated_us": loop / (r.steps * r.dt * 1e6),
+            "correction_s": r.wall.get("time_dispersion", 0.0),
+            "trace_error": float(err), "envelope_error": float(np.linalg.norm(env - env_ref) / np.linalg.norm(env_ref)),
+            "vp_measured": vp, "vp_error_vs_dispersion": vp / group - 1 if vp and group else None,
+            "energy_balance_error": sim.summary["energy"]["balance_error_relative"]}
 
 
 def _energy_envelope(traces, dt, frequency=F0):
@@ -239,7 +294,7 @@ def run_scenes(progress) -> list[dict]:
 
 def run(*, quick=False, arch="cpu", skip=(), progress=print) -> dict:
     sizes = (1_000, 10_000, 100_000) if quick else (1_000, 10_000, 100_000, 1_000_000)
-    safeties = (0.05, 0.25, 0.5, 0.95) if quick else (0.05, 0.1, 0.25, 0.5, 0.75, 0.95)
+    safeties = (0.1, 0.5, 0.9) if quick else (0.05, 0.1, 0.25, 0.5, 0.7, 0.8, 0.9, 0.95)
     result = {"units": "grain-steps per second; seconds; bytes", "arch": arch, "quick": quick,
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version()}}
     if "throughput" not in skip:
@@ -250,7 +305,8 @@ def run(*, quick=False, arch="cpu", skip=(), progress=print) -> dict:
             r["bandwidth_bound"] = bw / r["bytes_per_grain_step"]
             r["fraction_of_bound"] = r["taichi_all_threads"] / r["bandwidth_bound"]
     if "accuracy" not in skip:
-        result["accuracy"] = run_accuracy(safeties, arch, progress)
+        result["accuracy"] = run_accuracy(safeties, arch, progress,
+                                          sizes=ACCURACY_GRAINS[:1] if quick else ACCURACY_GRAINS)
     if "scenes" not in skip:
         result["scenes"] = run_scenes(progress)
     return result
@@ -266,12 +322,12 @@ def table(result: dict) -> str:
                          f"{r['taichi_all_threads']:>10.3g} {r['numpy']:>10.3g} {r['speedup_vs_numpy']:>8.1f} "
                          f"{r['bytes_per_grain_step']:>7} {r['fraction_of_bound']:>8.0%}")
     if "accuracy" in result:
-        lines.append(f"\n{'prec':>4} {'dt_safety':>9} {'trace err':>10} {'env err':>9} {'vp err':>8} "
-                     f"{'ms/us':>7}")
+        lines.append(f"\n{'grains':>7} {'prec':>4} {'time disp.':>10} {'dt_safety':>9} {'steps':>6} "
+                     f"{'trace err':>10} {'env err':>9} {'vp err':>8} {'ms/us':>7}")
         for r in result["accuracy"]:
-            lines.append(f"{r['precision']:>4} {r['dt_safety']:>9.2f} {r['trace_error']:>10.2e} "
-                         f"{r['envelope_error']:>9.2e} "
-                         f"{r['vp_error_vs_dispersion']:>8.1%} {r['wall_per_simulated_us'] * 1e3:>7.2f}")
+            lines.append(f"{r['grains']:>7} {r['precision']:>4} {r['time_dispersion']:>10} {r['dt_safety']:>9.2f} "
+                         f"{r['steps_stepped']:>6} {r['trace_error']:>10.2e} {r['envelope_error']:>9.2e} "
+                         f"{r['vp_error_vs_dispersion'] or math.nan:>8.1%} {r['wall_per_simulated_us'] * 1e3:>7.3f}")
     if "scenes" in result:
         lines.append("")
         for r in result["scenes"]:
@@ -295,5 +351,5 @@ def bench_to_files(*, quick=False, arch="cpu", skip=(), json_path=Path("media/be
             result["bandwidth_bytes_per_s"] = previous["bandwidth_bytes_per_s"]
     save_json(json_path, result)
     if "throughput" in result or "accuracy" in result:
-        bench_chart(result, chart_path, REFERENCE_SAFETY)
+        bench_chart(result, chart_path)
     return table(result)

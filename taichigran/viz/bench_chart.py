@@ -1,6 +1,7 @@
 """The chart of the `bench` verb (docs/benchmarks.md, 'Throughput' and 'Accuracy against the time
 step'): throughput (grain-steps/s) of taichigran and of the NumPy reference stepper against the
-number of grains, and wall time per simulated microsecond against receiver-trace error."""
+number of grains, and wall time per simulated microsecond against receiver-trace and envelope error,
+plain and with the time-dispersion correction (docs/time_dispersion.md)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,16 +11,18 @@ from taichigran.io.atomic import save_figure
 NUMBA_PARALLEL = 2.8e8           # grain-steps/s, docs/benchmarks.md, 'Peer codes' (numba, 2 cores)
 
 
-def bench_chart(result: dict, path: Path, reference_safety: float) -> Path:
-    """Left: throughput per precision; right: speed against accuracy, one point per dt_safety, the
-    error against the f64 run at `reference_safety`."""
+def bench_chart(result: dict, path: Path) -> Path:
+    """Left: throughput per precision; middle and right: trace and envelope error against wall time per
+    simulated microsecond, one point per dt_safety, plain (dashed) and with the time-dispersion
+    correction (solid), per lattice size; errors against the time-continuous answer."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     _throughput(axes[0], result.get("throughput", []))
-    _accuracy(axes[1], result.get("accuracy", []), reference_safety)
+    for ax, key in zip(axes[1:], ("trace_error", "envelope_error")):
+        _accuracy(ax, result.get("accuracy", []), key)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     plt.close(fig)
@@ -43,18 +46,21 @@ def _throughput(ax, rows):
         ax.legend(fontsize=8)
 
 
-def _accuracy(ax, rows, reference_safety):
-    for precision, marker in (("f64", "o"), ("f32", "^")):
-        sel = [r for r in rows if r["precision"] == precision]
-        if not sel:
-            continue
-        ax.plot([r["wall_per_simulated_us"] * 1e3 for r in sel], [r["trace_error"] for r in sel],
-                marker + "-", label=precision)
-        for r in sel:
-            ax.annotate(f"{r['dt_safety']:.2f}", (r["wall_per_simulated_us"] * 1e3, r["trace_error"]),
-                        fontsize=7, xytext=(3, 3), textcoords="offset points")
+def _accuracy(ax, rows, key):
+    curves = sorted({(r["grains"], r["precision"], r.get("time_dispersion", "none")) for r in rows})
+    colours = sorted({c[:2] for c in curves})          # one colour per lattice and precision
+    for grains, precision, mode in curves:
+        sel = [r for r in rows if (r["grains"], r["precision"], r.get("time_dispersion", "none"))
+               == (grains, precision, mode)]
+        x = [r["wall_per_simulated_us"] * 1e3 for r in sel]
+        ax.plot(x, [r[key] for r in sel], ("o-" if mode == "correct" else "s--"),
+                color=f"C{colours.index((grains, precision))}",
+                label=f"{grains:.0e} grains {precision}, {'corrected' if mode == 'correct' else 'plain'}")
+        for r, xi in zip(sel, x):
+            ax.annotate(f"{r['dt_safety']:.2f}", (xi, r[key]), fontsize=6, xytext=(2, 2),
+                        textcoords="offset points")
     ax.set(xscale="log", yscale="log", xlabel="wall time per simulated microsecond (ms)",
-           ylabel=f"receiver-trace error vs f64, dt_safety {reference_safety}",
+           ylabel=key.replace("_", " ") + " vs the time-continuous answer",
            title="Speed against accuracy (labels: dt_safety)")
     if rows:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
