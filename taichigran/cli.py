@@ -242,7 +242,8 @@ def add_absorption(sub):
                        description="Send plane-wave packets (P and S, Table 1 grains) at a set angle and "
                        "centre frequency into each boundary and measure the energy absorbed and the "
                        "amplitude reflection coefficient; writes a JSON and CSV table and "
-                       "media/absorption.png, and reproduces the paper's Receiver 1 measurement (Fig. 3).")
+                       "absorption.png (into runs/absorption/ unless --out), and reproduces the paper's "
+                       "Receiver 1 measurement (Fig. 3).")
     p.add_argument("--boundary", action="append", choices=("dashpot", "eq11", "layer"),
                    help="boundary kind to measure (repeatable; default all three; a rigid face is always "
                    "run as the control)")
@@ -270,7 +271,8 @@ def add_absorption(sub):
                    "e.g. porous.toml) at --frequencies (default 200e3,400e3) against its own undamped "
                    "continuation, for the dashpots and layers of 20, 30 and the default grains (or --layer-grains)")
     p.add_argument("--duration", type=float, default=60e-6, help="with --packing: the run (s, default 60e-6)")
-    p.add_argument("--out", type=Path, default=Path("media"), help="folder for absorption.png (default media)")
+    p.add_argument("--out", type=Path, default=absorption.OUT, help=f"output folder (default {absorption.OUT}; "
+                   "--out media refreshes the committed figures)")
     p.add_argument("--json", type=Path, help="table as JSON (default OUT/absorption.json)")
     p.add_argument("--csv", type=Path, help="table as CSV (default OUT/absorption.csv)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -304,8 +306,10 @@ def add_bench(sub):
                        description=bench.__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="smaller sizes and fewer settings (about a minute)")
     p.add_argument("--arch", choices=scene_mod.ARCHS, default="cpu")
-    p.add_argument("--json", type=Path, default=Path("media/bench.json"), help="figures as JSON")
-    p.add_argument("--chart", type=Path, default=Path("media/speed_accuracy.png"))
+    p.add_argument("--out", type=Path, default=bench.OUT, help=f"output folder (default {bench.OUT}; "
+                   "--out media refreshes the committed figures)")
+    p.add_argument("--json", type=Path, help="figures as JSON (default OUT/bench.json)")
+    p.add_argument("--chart", type=Path, help="speed against accuracy chart (default OUT/speed_accuracy.png)")
     p.add_argument("--skip", nargs="*", default=[], choices=["throughput", "accuracy", "scenes"])
     p.add_argument("--frontier", metavar="SCENE", help="instead: trace and envelope error of SCENE against "
                    "the time-continuous answer, plain and with [run] time_dispersion = \"correct\", per "
@@ -321,10 +325,10 @@ def bench_verb(args) -> int:
                               progress=lambda msg: print(msg, file=sys.stderr, flush=True))
         print(bench.frontier_table(rows))
         return 0
-    text = bench.bench_to_files(quick=args.quick, arch=args.arch, skip=args.skip, json_path=args.json,
-                                chart_path=args.chart)
+    text, paths = bench.bench_to_files(quick=args.quick, arch=args.arch, skip=args.skip, out=args.out,
+                                       json_path=args.json, chart_path=args.chart)
     print(text)
-    print(f"wrote {args.json} and {args.chart}")
+    print("wrote " + " and ".join(map(str, paths)))
     return 0
 
 

@@ -63,6 +63,15 @@ def check_run_folder(run_dir, what: str) -> Path:
     return run_dir
 
 
+def check_file(path, what: str, example: str = "table.json") -> Path:
+    """A file to write (a table, JSON): not a folder, in a folder that can hold it. Nothing is created."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path}: is a folder; give a file name, e.g. {path / example}")
+    check_folder(path.parent, what, given=path)
+    return path
+
+
 def image_formats() -> tuple[str, ...]:
     """File suffixes matplotlib writes (png, pdf, svg, jpg, ...), without the dot."""
     from matplotlib.backend_bases import FigureCanvasBase

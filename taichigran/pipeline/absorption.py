@@ -44,6 +44,7 @@ from taichigran.config.scene import Material
 from taichigran.errors import UserError
 from taichigran.geometry.strip import FACES, TABLE1, Strip, face_geometry, grains, plane_wave, strip
 from taichigran.io.atomic import save_json, save_text
+from taichigran.io.paths import check_file, check_folder, check_image
 from taichigran.physics import absorber, lattice
 from taichigran.physics.lattice import WAVES
 from taichigran.pipeline.receiver1 import receiver1, receiver1_scene
@@ -60,6 +61,7 @@ CLOSURE_TOLERANCE = 0.02
 # depends on it (against 0.1, the scenes' default: dashpot within 0.15, Eq. 11 within 0.4, the layer
 # within 0.0003 percentage points at 100-600 kHz), and 0.5 is 5 times cheaper.
 MEASURE_DT_SAFETY = 0.5
+OUT = Path("runs/absorption")     # the default output folder; `--out media` refreshes the committed figures
 RETRY_SIGMA = (3.0, 8.0)         # such a measurement is repeated with packets this much longer
 
 
@@ -259,19 +261,32 @@ def _within(option: str, values, lo: float, hi: float, unit: str):
     return tuple(values)
 
 
-def replot(json_path: Path, out: Path, csv_path: Path | None = None) -> tuple[str, list]:
+def output_paths(out: Path, **files) -> dict:
+    """The files of the verb, each as given (e.g. json=PATH) or in `out` (json=None: OUT/absorption.json),
+    checked before any work: one-line UserErrors. Returns {name: path}."""
+    out = check_folder(out, "--out")
+    paths = {}
+    for name, path in files.items():
+        default = out / f"absorption.{name}"
+        paths[name] = (check_image(path or default, "--out") if name == "png"
+                       else check_file(path or default, f"--{name}", default.name))
+    return paths
+
+
+def replot(json_path: Path, out: Path = OUT, csv_path: Path | None = None) -> tuple[str, list]:
     """Redraw OUT/absorption.png and the CSV from a table written before (no runs)."""
+    paths = output_paths(out, csv=csv_path, png=None)
     try:
         result = json.loads(Path(json_path).read_text())
         result["rows"], result["layer"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise UserError(f"{json_path}: --replot needs a table written by this verb ({err})") from None
-    paths = [save_text(csv_path or out / "absorption.csv", _csv(result["rows"]))]
-    absorption_figure(result, out / "absorption.png")
-    return format_result(result), paths + [out / "absorption.png"]
+    written = [save_text(paths["csv"], _csv(result["rows"]))]
+    absorption_figure(result, paths["png"])
+    return format_result(result), written + [paths["png"]]
 
 
-def _check(*, layer_grains, layer_damping, layer_power, dt_safety, paths: dict):
+def _check(*, layer_grains, layer_damping, layer_power, dt_safety):
     """One-line UserErrors for the verb's options other than frequencies and angles."""
     if layer_grains is not None and not (1 <= layer_grains <= 400):
         raise UserError(f"--layer-grains {layer_grains}: must lie in [1, 400]")
@@ -281,14 +296,11 @@ def _check(*, layer_grains, layer_damping, layer_power, dt_safety, paths: dict):
         raise UserError(f"--layer-power {layer_power:g}: must be > 0")
     if dt_safety is not None and not (0 < dt_safety < 1):
         raise UserError(f"--dt-safety {dt_safety:g}: must lie in (0, 1) (1 is the stability limit)")
-    for opt, path in paths.items():
-        if path is not None and path.exists() and (path.is_dir() != (opt == "--out")):
-            raise UserError(f"{path}: {opt} must be {'a folder' if opt == '--out' else 'a file'}")
 
 
 def measure_boundaries(*, boundaries=None, frequencies=None, angles=None, waves="both", faces="both",
                        layer_grains=None, layer_damping=None, layer_power=absorber.DEFAULT_POWER,
-                       dt_safety=None, quick=False, receiver_1=True, out=Path("media"), json_path=None,
+                       dt_safety=None, quick=False, receiver_1=True, out=OUT, json_path=None,
                        csv_path=None, progress=True) -> tuple[str, list]:
     """The `absorption` verb: measure, write JSON, CSV and absorption.png into `out`; returns the
     printed table and the paths written. Frequencies in Hz, angles in degrees."""
@@ -306,8 +318,8 @@ def measure_boundaries(*, boundaries=None, frequencies=None, angles=None, waves=
         angles_ = _within("--angles", angles, 0.0, 85.0, "degrees")
     waves_ = ("P",) if quick and waves == "both" else (WAVES if waves == "both" else (waves,))
     faces_ = FACES if faces == "both" else (faces,)
-    _check(layer_grains=layer_grains, layer_damping=layer_damping, layer_power=layer_power, dt_safety=dt_safety,
-           paths={"--json": json_path, "--csv": csv_path, "--out": out})
+    _check(layer_grains=layer_grains, layer_damping=layer_damping, layer_power=layer_power, dt_safety=dt_safety)
+    paths = output_paths(out, json=json_path, csv=csv_path, png=None)
     report = Progress("absorption", progress)
     result = table(kinds, freqs, angles_, waves_, faces_, TABLE1, layer_grains=layer_grains,
                    layer_damping=layer_damping, layer_power=layer_power, dt_safety=dt_safety, progress=report)
@@ -318,11 +330,9 @@ def measure_boundaries(*, boundaries=None, frequencies=None, angles=None, waves=
         report.say("Receiver 1 of Fig. 3 (Taichi runs)")
         result["receiver1"] = receiver1(duration=40e-6 if quick else 60e-6, layer_grains=layer_grains,
                                         layer_damping=layer_damping, layer_power=layer_power)
-    paths = [save_json(json_path or out / "absorption.json", result),
-             save_text(csv_path or out / "absorption.csv", _csv(result["rows"]))]
-    absorption_figure(result, out / "absorption.png")
-    paths.append(out / "absorption.png")
-    return format_result(result), paths
+    written = [save_json(paths["json"], result), save_text(paths["csv"], _csv(result["rows"]))]
+    absorption_figure(result, paths["png"])
+    return format_result(result), written + [paths["png"]]
 
 
 def format_result(result: dict) -> str:
@@ -349,13 +359,15 @@ def format_result(result: dict) -> str:
 
 
 def measure_packing(scene_name: str, *, frequencies=None, duration: float = 60e-6, layer_grains=None,
-                    out: Path = Path("media"), json_path: Path | None = None,
+                    out: Path = OUT, json_path: Path | None = None,
                     progress: bool = True) -> tuple[str, list]:
     """Receiver 1 in the packing of a scene (`receiver1_scene`) at each frequency (default 200 and
     400 kHz), 7 mm from the source (at most 0.3 of the packing's smaller side), for the dashpots and
     layers of 20, 30 and the default grains (or `layer_grains`); written to OUT/absorption_<scene>.json.
     Returns the table as text and the paths written."""
     scene = scene_mod.load(scene_name)
+    name = f"absorption_{scene.name}.json"
+    json_path = check_file(json_path or check_folder(out, "--out") / name, "--json", name)
     distance = min(7e-3, 0.3 * min(scene.packing.width, scene.packing.height))
     layers = (layer_grains,) if layer_grains else (20, 30, None)
     report = Progress("absorption", progress)
@@ -363,7 +375,7 @@ def measure_packing(scene_name: str, *, frequencies=None, duration: float = 60e-
     for f in frequencies or (200e3, 400e3):
         report.say(f"Receiver 1 in {scene.name} ({scene.packing.kind}), {f / 1e3:g} kHz, {duration * 1e6:g} us")
         results.append(receiver1_scene(scene, f, duration=duration, distance=distance, layers=layers))
-    path = save_json(json_path or out / f"absorption_{scene.name}.json", {"receiver1": results})
+    path = save_json(json_path, {"receiver1": results})
     lines = [f"Receiver 1 ({results[0]['distance'] * 1e3:g} mm from the source at the centre of "
              f"{scene.name}'s {scene.packing.kind} packing, {duration * 1e6:g} us): energy absorbed "
              "against the rigid box, the reference its undamped continuation"]

@@ -32,6 +32,7 @@ from taichigran.config import scene as scene_mod
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.io.atomic import save_json
+from taichigran.io.paths import check_file, check_folder, check_image
 from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation import reference
@@ -336,20 +337,48 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def bench_to_files(*, quick=False, arch="cpu", skip=(), json_path=Path("media/bench.json"),
-                   chart_path=Path("media/speed_accuracy.png")) -> str:
-    """Run the benchmarks, write their JSON and chart, return the printed tables. Parts skipped keep
-    their figures from the last JSON."""
+OUT = Path("runs/bench")     # the default output folder; `--out media` refreshes the committed figures
+
+
+def output_paths(out=OUT, json_path=None, chart_path=None) -> tuple[Path, Path]:
+    """bench.json and the chart (by default in `out`), checked before any work: one-line UserErrors."""
+    out = check_folder(out, "--out")
+    return (check_file(json_path or out / "bench.json", "--json", "bench.json"),
+            check_image(chart_path or out / "speed_accuracy.png", "--chart"))
+
+
+def _previous(json_path: Path, arch: str, quick: bool, skip) -> dict:
+    """The last bench.json, for the parts skipped, when it was measured as this bench is (arch, --quick)."""
+    if not skip or not json_path.exists():
+        return {}
+    try:
+        previous = json.loads(json_path.read_text())
+        why = None if (previous.get("arch"), previous.get("quick")) == (arch, quick) else \
+            f"measured with arch {previous.get('arch')}, quick {previous.get('quick')}"
+    except (OSError, ValueError, AttributeError) as err:
+        why = f"unreadable ({type(err).__name__})"
+    if why:
+        print(f"bench: {', '.join(skip)} from {json_path} not kept: {why}", file=sys.stderr)
+        return {}
+    return previous
+
+
+def bench_to_files(*, quick=False, arch="cpu", skip=(), out=OUT, json_path=None,
+                   chart_path=None) -> tuple[str, list]:
+    """Run the benchmarks, write their JSON and chart (default OUT/bench.json and OUT/speed_accuracy.png,
+    checked before anything runs); return the printed tables and the paths written. Parts skipped keep
+    their figures from the last JSON when it was measured on the same arch with the same --quick."""
+    json_path, chart_path = output_paths(out, json_path, chart_path)
+    previous = _previous(json_path, arch, quick, skip)
     result = run(quick=quick, arch=arch, skip=skip,
                  progress=lambda msg: print(msg, file=sys.stderr, flush=True))
-    if skip and json_path.exists():           # keep the parts not re-run from the last bench
-        previous = json.loads(json_path.read_text())
-        for part in skip:
-            if part in previous:
-                result[part] = previous[part]
-        if "throughput" in skip and "bandwidth_bytes_per_s" in previous:
-            result["bandwidth_bytes_per_s"] = previous["bandwidth_bytes_per_s"]
+    for part in skip:                          # keep the parts not re-run from the last bench
+        if part in previous:
+            result[part] = previous[part]
+    if "throughput" in skip and "bandwidth_bytes_per_s" in previous:
+        result["bandwidth_bytes_per_s"] = previous["bandwidth_bytes_per_s"]
     save_json(json_path, result)
     if "throughput" in result or "accuracy" in result:
         bench_chart(result, chart_path)
-    return table(result)
+    charted = "throughput" in result or "accuracy" in result
+    return table(result), [json_path, chart_path] if charted else [json_path]
