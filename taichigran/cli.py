@@ -137,13 +137,15 @@ def add_render(sub):
     p.add_argument("--budget", type=float, default=viewer.DEFAULT_BUDGET / 1e6,
                    help="html: largest page in MB (default 4); every k-th frame and fewer fields above it")
     p.add_argument("--fps", type=float, default=20, help="movie frames per second (default 20)")
-    p.add_argument("--size", type=int, default=512,
-                   help="longer side of the wavefield image in px (default 512)")
+    p.add_argument("--size", type=int, default=None,
+                   help="longer side of the wavefield image in px (default 800: frames about 1000 px wide "
+                   "with their axes and colour bar; html: 512)")
     p.add_argument("--times", type=_floats("--times"), help="snapshot times in s, comma-separated "
                    "(default: 1/10, 1/4, 1/2 and the end of the record)")
     p.add_argument("--every", type=int, default=1, help="movie of every N-th frame (default 1)")
     p.add_argument("--scale", choices=("log", "linear", "symmetric"),
-                   help="colour scale (default: log for magnitudes, symmetric for components)")
+                   help="colour scale (default: linear from 0 for magnitudes, where the wavefront stands "
+                   "out; log shows the faint coda; symmetric for components)")
     p.add_argument("--vmax", type=float, help="top of the colour scale (default: 99.5th percentile)")
     p.add_argument("--cmap", help="matplotlib colour map (default inferno / RdBu_r)")
     p.add_argument("--vtk", action="store_true",
@@ -154,12 +156,13 @@ def add_render(sub):
 
 def render_verb(args) -> int:
     check_run_folder(args.run_dir, "render")
+    size = {} if args.size is None else {"size": args.size}      # each writer's own default
     if args.format == "html":
-        print(viewer.write_viewer(args.run_dir, size=args.size, fps=args.fps, budget=int(args.budget * 1e6),
-                                  progress=not args.quiet))
+        print(viewer.write_viewer(args.run_dir, fps=args.fps, budget=int(args.budget * 1e6),
+                                  progress=not args.quiet, **size))
         return 0
     paths = movie.render_run(args.run_dir, field=args.field, fmt=args.format, fps=args.fps,
-                             size=args.size, vtk=args.vtk, progress=not args.quiet, scale=args.scale,
+                             vtk=args.vtk, **size, progress=not args.quiet, scale=args.scale,
                              vmax=args.vmax, cmap=args.cmap, snapshot_times=args.times,
                              every=args.every)
     for p in paths:

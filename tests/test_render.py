@@ -153,7 +153,7 @@ def test_snapshots_are_reproducible(tmp_path):
     img = iio.imread(snap)
     f = load_frames(run)
     h, w = Raster(f["xy"], f["radius"], tuple(f["box"]), size=96).shape
-    assert w == 96 and img.shape[0] == h and img.shape[1] > w  # the colour bar is at the right
+    assert w == 96 and img.shape[0] > h and img.shape[1] > w  # axes, title and colour bar around it
     # the snapshot is the movie frame at that time
     movie = iio.imread(run / "movie_vmag.gif", index=None)
     assert np.array_equal(movie[2][..., :3], img[..., :3])
@@ -340,3 +340,76 @@ def test_a_run_without_frames_says_so(tmp_path, capsys):
     assert cli.main(["render", str(run), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "saved no frames" in err and "frame_interval" in err
+
+
+def frame_parts(run, size=800, **options):
+    """The snapshot at 6 us as palette indices, its composer, and where the raster image sits in it."""
+    from PIL import Image
+
+    from taichigran.viz.frame import FrameComposer
+    from taichigran.viz.movie import scale_samples
+
+    render_run(run, size=size, progress=False, snapshot_times=[6e-6], movie=False, **options)
+    png = Image.open(run / "snapshot_vmag_6us.png")
+    f = load_frames(run)
+    raster = Raster(f["xy"], f["radius"], tuple(f["box"]), size=size)
+    sc = ColourScale.for_field("vmag", scale_samples(f, "vmag"), **options)
+    comp = FrameComposer(sc, raster, source_xy=f["xy"][int(f["source_id"])],
+                         receiver_xy=f["xy"][f["receiver_ids"]])
+    return np.array(png), comp, raster, f, sc
+
+
+def test_snapshots_read_like_a_figure(tmp_path):
+    """Issue 11 item 13: axes in mm, source and receivers marked, time and field in the title, a
+    colour bar with labels, about 1000 px wide at the default size."""
+    from taichigran.viz.raster import INK, RECEIVER, SOURCE, STRIP
+
+    run, _ = make_run(tmp_path / "r", nf=5)
+    idx, comp, raster, f, sc = frame_parts(run)
+    h, w = raster.shape
+    assert idx.shape == comp.shape and 900 <= idx.shape[1] <= 1100 and idx.shape[0] > h + 3 * comp.font_px
+    assert comp.font_px >= 14                                   # text a person can read
+    inner = idx[comp.y0:comp.y0 + h, comp.x0:comp.x0 + w]
+    drawn = raster.index_image(sc.index(field_values("vmag", f["velocity"][2], f["displacement"][2])))
+    stamped = np.isin(inner, (SOURCE, RECEIVER)) | ((inner == INK) & (drawn != INK)) | (inner == STRIP)
+    assert np.array_equal(inner[~stamped], drawn[~stamped])    # the wavefield, exactly, under the markers
+    col, row = raster.to_pixel(f["xy"][int(f["source_id"])])
+    assert inner[int(row), int(col)] == SOURCE                  # the source star on its grain
+    for xy in f["xy"][f["receiver_ids"]]:
+        c, r = raster.to_pixel(xy)
+        assert RECEIVER in inner[int(r) - 3:int(r) + 4, int(c) - 3:int(c) + 4]
+    assert (idx[:comp.y0 - 1] == INK).sum() > 50                 # a title with the time
+    assert (idx[comp.y0 + h + 2:, comp.x0:comp.x0 + w] == INK).sum() > 100   # x ticks and labels
+    assert (idx[comp.y0:comp.y0 + h, :comp.x0 - 2] == INK).sum() > 100       # y ticks and labels
+    # the colour bar: the whole colour map from top to bottom, labelled at the right
+    b0, b1 = comp._bar
+    bar = idx[comp.y0:comp.y0 + h, (b0 + b1) // 2]
+    assert bar[0] == N_COLOURS - 1 and bar[-1] == 0 and np.all(np.diff(bar.astype(int)) <= 0)
+    assert (idx[comp.y0:comp.y0 + h, b1 + 2:] == INK).sum() > 200
+
+
+def test_colour_bar_labels_and_default_scale():
+    from taichigran.viz.frame import bar_labels
+
+    lin = ColourScale.for_field("vmag", np.linspace(0, 2.87e-5, 1000), percentile=100)
+    assert lin.kind == "linear" and lin.vmin == 0            # magnitudes: the wavefront stands out
+    ticks, label, top = bar_labels(lin)
+    assert label == "|v| (10⁻⁵ m/s)" and top == "2.87" and ticks[0][0] == "0"
+    log = ColourScale.for_field("vmag", np.linspace(0, 2.87e-5, 1000), percentile=100, scale="log")
+    ticks, label, top = bar_labels(log)
+    assert label == "|v| (m/s, log scale)" and top == "2.9×10⁻⁵"   # the top of the bar labelled
+    assert [t for t, _ in ticks] == ["10⁻⁷", "10⁻⁶", "10⁻⁵"]
+    assert ColourScale.for_field("ux", np.linspace(-1, 1, 9)).kind == "symmetric"
+
+
+def test_movie_frames_stay_fast(tmp_path):
+    """A frame around the image costs about a millisecond (issue 11 item 13: the movie stays cheap)."""
+    import time
+
+    run, _ = make_run(tmp_path / "r", nf=5)
+    _, comp, raster, f, sc = frame_parts(run)
+    image = raster.index_image(sc.index(field_values("vmag", f["velocity"][2], f["displacement"][2])))
+    t0 = time.perf_counter()
+    for k in range(50):
+        comp.compose(image, 1e-6 * k)
+    assert (time.perf_counter() - t0) / 50 < 0.02             # s per frame, loaded 2-core machine

@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from taichigran.backend import ensure_taichi
-from taichigran.viz.raster import ColourScale, FrameComposer, Raster, field_values, frame_extent
+from taichigran.viz.frame import FrameComposer
+from taichigran.viz.raster import ColourScale, Raster, field_values, frame_extent
 
 LIVE_FIELDS = ("vmag", "vx", "vy", "umag")
 
@@ -52,9 +53,8 @@ class LiveView:
         try:
             raster = Raster(xy, radius, frame_extent(xy, radius, box), size)
             ti = ensure_taichi()
-            h, w = raster.shape
-            strip = FrameComposer(ColourScale.for_field("vmag", None, vmax=1.0), h, w).strip_width
-            gui = ti.GUI(title, res=(w + strip, h), show_gui=True, fast_gui=False)
+            h, w = FrameComposer(ColourScale.for_field("vmag", None, vmax=1.0), raster).shape
+            gui = ti.GUI(title, res=(w, h), show_gui=True, fast_gui=False)
         except Exception as err:  # a display variable without a usable display
             print(f"no usable display ({type(err).__name__}): rendering off-screen", file=sys.stderr)
             return None
@@ -72,7 +72,7 @@ class LiveView:
         if key != self._key:
             self._top[self.field] = top
             sc = ColourScale.for_field(self.field, None, vmax=top)
-            self._composer = FrameComposer(sc, *self.raster.shape)
+            self._composer = FrameComposer(sc, self.raster)
             self._palette = sc.palette()
             self._key = key
         return self._composer.scale

@@ -4,14 +4,17 @@
 [nf, N, 2] m/s and m; ``xy`` [N, 2] m, rest positions; ``radius`` [N] m; ``boundary`` [N]; ``box`` [4]
 m) and writes, into the same folder:
 
-- ``snapshot_<field>_<t in us>us.png``: one frame with its colour bar and time (palette PNG);
+- ``snapshot_<field>_<t in us>us.png``: one frame as a figure (palette PNG): axes in mm, source and
+  receivers marked, the run, field and time in the title, a colour bar (``taichigran.viz.frame``);
 - ``movie_<field>.gif|.mp4|.png`` (the ``.png`` movie is an animated PNG), encoded in a background
   thread while the frames are coloured;
 - with ``vtk=True``: ``wavefield.pvd`` and ``vtk/wavefield_<k>.vtu`` (``taichigran.io.vtk``).
 
 Fields: ``vmag`` |v| (default), ``vx``, ``vy`` (m/s); ``umag`` |u|, ``ux``, ``uy`` (m). The colour scale
-is fixed over the whole movie so that decay shows: log over 3 decades below the 99.5th percentile of
-all frames for magnitudes, symmetric linear for signed components (``taichigran.viz.raster``).
+is fixed over the whole movie so that decay shows: linear from 0 to the 99.5th percentile of all
+frames for magnitudes (the wavefront stands out; ``scale="log"``, 3 decades, shows the faint coda),
+symmetric linear for signed components (``taichigran.viz.raster``). pictures.json records the
+frames.npz they were drawn from (``taichigran.io.runfolder.pictures_record``).
 ``compare_runs`` (paper Fig. 4) lives in ``taichigran.viz.figures``, ``LiveView`` in
 ``taichigran.viz.live``. Writing the same run with the same options gives the same bytes (PNG, GIF).
 """
@@ -31,9 +34,10 @@ import numpy as np
 from taichigran.errors import UserError
 from taichigran.io.atomic import atomic_write
 from taichigran.io.paths import check_run_folder
-from taichigran.io.runfolder import load_frames, pictures_record, save_pictures
+from taichigran.io.runfolder import load_frames, load_summary, pictures_record, save_pictures
 from taichigran.io.vtk import require_meshio, write_vtk_series
-from taichigran.viz.raster import ColourScale, FrameComposer, Raster, field_values, frame_extent
+from taichigran.viz.frame import FrameComposer
+from taichigran.viz.raster import FIELDS, ColourScale, Raster, field_values, frame_extent
 
 FORMATS = ("gif", "mp4", "png")
 
@@ -173,15 +177,16 @@ class MovieWriter:
             os.unlink(self._tmp)
 
 
-def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_times=None,
+def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=800, snapshot_times=None,
                vtk=False, progress=True, scale=None, vmax=None, cmap=None, movie=True,
                every=1) -> list[Path]:
     """Snapshots and a movie of the frames in ``run_dir`` (see the module docstring).
 
     snapshot_times: times in s (the nearest frame is drawn); default: 1/10, 1/4, 1/2 and the end of
     the record. fmt: "gif", "mp4" (needs imageio-ffmpeg; otherwise a one-line note and a GIF) or
-    "png" (animated PNG). size: the longer side of the wavefield image in px (the colour bar is added
-    at the right). scale: "log", "linear" or "symmetric" (default by field); vmax: top of the scale;
+    "png" (animated PNG). size: the longer side of the wavefield image in px (axes, title and colour
+    bar around it: 800 px gives frames about 1000 px wide). scale: "linear", "log" or "symmetric"
+    (default by field); vmax: top of the scale;
     cmap: a matplotlib colour map. every: the movie takes every ``every``-th frame (smaller files).
     movie=False: snapshots only. Returns the paths written.
     """
@@ -197,6 +202,9 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
                                cmap=cmap)
     raster = Raster(frames["xy"], frames["radius"],
                     frame_extent(frames["xy"], frames["radius"], frames["box"]), size)
+    composer = FrameComposer(sc, raster, source_xy=frames["xy"][int(frames["source_id"])],
+                             receiver_xy=frames["xy"][np.asarray(frames["receiver_ids"], int)],
+                             title=_title(run_dir, field))
     writer = None
     if movie:
         if fmt == "mp4" and not have_ffmpeg():
@@ -206,7 +214,7 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=512, snapshot_t
         writer = MovieWriter(run_dir / f"movie_{field}.{fmt}", sc.palette(), fps)
     movie_ks = set(range(0, len(t), int(every))) if movie else set()
     try:
-        written = _draw_frames(run_dir, frames, field, sc, raster, snaps, movie_ks, writer, progress)
+        written = _draw_frames(run_dir, frames, field, composer, snaps, movie_ks, writer, progress)
     except BaseException:
         if writer is not None:
             writer.abort()
@@ -230,11 +238,21 @@ def _check_options(fmt, fps, every, vtk) -> None:
         require_meshio()  # one line on how to install it
 
 
-def _draw_frames(run_dir, frames, field, sc, raster, snaps, movie_ks, writer, progress) -> list[Path]:
+def _title(run_dir: Path, field: str) -> str:
+    """The frames' title before the time: the run's name and boundary (summary.json), the field."""
+    try:
+        scene = load_summary(run_dir)["scene"]
+        name = f"{scene['name']} ({scene['boundary']['kind']} boundary)"
+    except (UserError, KeyError, TypeError):
+        name = run_dir.name
+    return f"{name}: {FIELDS[field][0]}"
+
+
+def _draw_frames(run_dir, frames, field, comp, snaps, movie_ks, writer, progress) -> list[Path]:
     """Colour each frame that a snapshot or the movie needs: snapshots saved as PNG, movie frames
     queued to `writer` (closed at the end); a frame counter on a terminal, one summary line in a log."""
     t = frames["t"]
-    comp = FrameComposer(sc, *raster.shape)
+    sc, raster = comp.scale, comp.raster
     palette = sc.palette()
     ks = sorted(movie_ks | set(snaps)) if movie_ks else snaps
     written = []
@@ -256,7 +274,7 @@ def _draw_frames(run_dir, frames, field, sc, raster, snaps, movie_ks, writer, pr
     if writer is not None:
         written.append(writer.close())
     if progress:
-        h, w = raster.shape
+        h, w = comp.shape
         print(f"{chr(13) if live else ''}render: {len(ks)} frames of {raster.n} grains at {w}x{h} px, "
               f"{1e3 * busy / max(len(ks), 1):.1f} ms/frame to colour, "
               f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)

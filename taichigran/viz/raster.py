@@ -7,9 +7,10 @@ A frame is drawn in two steps:
    overlapping contacts resolve to the same grain on every run). Grains are drawn at their rest
    positions ``xy``: displacements (~1e-6 m) are far below a pixel (~1e-4 m).
 2. Per frame: each grain's value (``field_values``) is mapped by a ``ColourScale`` to an index into a
-   256-entry palette (``N_COLOURS`` colour-map entries + background/text colours), then gathered
-   into the pixel image. Frames stay palette images (uint8 [H, W]) until written: GIF and PNG take them
-   as they are, MP4 gets ``palette[frame]`` (uint8 [H, W, 3]).
+   256-entry palette (``N_COLOURS`` colour-map entries + background, paper, ink and marker colours),
+   then gathered into the pixel image. ``taichigran.viz.frame`` puts axes, markers, title and colour
+   bar around it. Frames stay palette images (uint8 [H, W]) until written: GIF and PNG take them as
+   they are, MP4 gets ``palette[frame]`` (uint8 [H, W, 3]).
 
 Units: positions and radii in m, velocities in m/s, displacements in m, time in s. Pixel (row j,
 column i) has its centre at x = x0 + (i + 0.5) / px_per_m, y = y1 - (j + 0.5) / px_per_m (row 0 at the
@@ -36,11 +37,17 @@ FIELDS = {
 }
 N_COLOURS = 250          # palette entries 0..249: the colour map, low to high
 BACKGROUND = 250         # pores and the area outside the packing
-STRIP = 251              # colour-bar strip background
-INK = 252                # text and tick marks
+STRIP = 251              # the paper around the image (viz.frame)
+INK = 252                # text, axes and tick marks
+GREY = 253               # the edges of anti-aliased text
+SOURCE = 254             # the source marker
+RECEIVER = 255           # the receiver markers
 BACKGROUND_RGB = (150, 150, 150)
 STRIP_RGB = (255, 255, 255)
 INK_RGB = (0, 0, 0)
+GREY_RGB = (140, 140, 140)
+SOURCE_RGB = (65, 105, 225)    # royal blue, as in the compare figure
+RECEIVER_RGB = (50, 205, 50)   # lime green
 MAX_SIZE = 16384         # px, longest image side: 2.7e8 pixels, far inside int32 indices and GIF's 65535
 
 
@@ -133,6 +140,7 @@ class Raster:
         _raster_kernel()(cx.astype(np.float32), cy.astype(np.float32), r, ids)
         ids[ids < 0] = self.n
         self.ids = ids
+        self._gather = ids.astype(np.intp)   # native-width indices: the per-frame gather twice as fast
 
     def to_pixel(self, xy):
         """Continuous pixel coordinates (column, row) of points ``xy`` [..., 2] (m)."""
@@ -145,7 +153,7 @@ class Raster:
         lut = np.empty(self.n + 1, np.uint8)
         lut[: self.n] = grain_index
         lut[self.n] = BACKGROUND
-        return lut[self.ids]
+        return lut[self._gather]
 
 
 def field_values(field: str, velocity, displacement) -> np.ndarray:
@@ -165,8 +173,8 @@ def field_values(field: str, velocity, displacement) -> np.ndarray:
 class ColourScale:
     """Map values to palette indices 0..N_COLOURS-1.
 
-    kind: "log" (magnitudes: vmin..vmax on a log axis, below vmin and zero at the bottom), "linear"
-    (vmin..vmax) or "symmetric" (signed components: -vmax..vmax, zero in the middle).
+    kind: "linear" (magnitudes: 0..vmax), "log" (vmin..vmax on a log axis, below vmin and zero at
+    the bottom) or "symmetric" (signed components: -vmax..vmax, zero in the middle).
     """
 
     kind: str
@@ -179,13 +187,14 @@ class ColourScale:
     def for_field(cls, field, samples, *, scale=None, vmax=None, cmap=None, percentile=99.5,
                   decades=3.0):
         """Scale for ``field`` fixed over a movie: the top is the ``percentile`` of |samples| (all
-        frames, all grains) unless ``vmax`` is given; magnitudes default to a log scale spanning
-        ``decades``, signed components to a symmetric linear one."""
+        frames, all grains) unless ``vmax`` is given; magnitudes default to a linear scale from 0
+        (the wavefront stands out, as in the compare figure; a log scale spanning ``decades`` shows
+        the faint coda instead but flattens the front), signed components to a symmetric one."""
         if field not in FIELDS:
             raise UserError(f"field {field!r} is not known; choose one of {', '.join(FIELDS)}")
         name, unit, signed = FIELDS[field]
         if scale is None:
-            scale = "symmetric" if signed else "log"
+            scale = "symmetric" if signed else "linear"
         if scale not in ("log", "linear", "symmetric"):
             raise UserError(f"colour scale {scale!r} is not known; choose log, linear or symmetric")
         if signed and scale == "log":
@@ -221,7 +230,7 @@ class ColourScale:
 
     def palette(self) -> np.ndarray:
         """uint8 [256, 3]: the colour map sampled at the centres of N_COLOURS bins, then the
-        background, strip and ink colours."""
+        background, paper, ink, grey and marker colours."""
         import matplotlib
 
         cm = matplotlib.colormaps.get(self.cmap)
@@ -231,6 +240,7 @@ class ColourScale:
         rgba = cm((np.arange(N_COLOURS) + 0.5) / N_COLOURS)
         pal[:N_COLOURS] = np.round(rgba[:, :3] * 255).astype(np.uint8)
         pal[BACKGROUND], pal[STRIP], pal[INK] = BACKGROUND_RGB, STRIP_RGB, INK_RGB
+        pal[GREY], pal[SOURCE], pal[RECEIVER] = GREY_RGB, SOURCE_RGB, RECEIVER_RGB
         return pal
 
     def ticks(self):
@@ -244,64 +254,3 @@ class ColourScale:
             vals = [v for v in MaxNLocator(5, symmetric=self.kind == "symmetric")
                     .tick_values(self.vmin, self.vmax) if self.vmin - 1e-12 <= v <= self.vmax + 1e-12]
         return [(v, float(self.normalise(v))) for v in vals]
-
-
-def _font(px):
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=px)
-    except TypeError:  # Pillow < 10.1: one bitmap size
-        return ImageFont.load_default()
-
-
-def _fmt(v):
-    if v == 0:
-        return "0"
-    e = int(math.floor(math.log10(abs(v))))
-    m = v / 10.0 ** e
-    return f"1e{e}" if abs(abs(m) - 1) < 1e-6 and v > 0 else f"{m:.3g}e{e}"
-
-
-class FrameComposer:
-    """Palette frames with a colour-bar strip at the right: the time on top, the field's label, a bar
-    with the colour map and tick labels. ``compose(image, t)`` -> uint8 [H, W + strip]."""
-
-    def __init__(self, scale: ColourScale, height: int, width: int):
-        from PIL import Image, ImageDraw
-
-        self.scale = scale
-        self.height = h = int(height)
-        self.font_px = fs = max(9, h // 36)
-        self.font = _font(fs)
-        sw = max(8 * fs, h // 5)
-        sw += (sw + width) % 2  # even total width
-        strip = Image.new("P", (sw, h), STRIP)
-        top, bottom = int(3.6 * fs), h - fs
-        bar_x0, bar_x1 = fs // 2, fs // 2 + max(6, fs)
-        rows = np.arange(top, bottom)
-        s = 1.0 - (rows - top + 0.5) / (bottom - top)
-        bar = np.minimum((s * N_COLOURS).astype(np.int32), N_COLOURS - 1).astype(np.uint8)
-        arr = np.array(strip)
-        arr[top:bottom, bar_x0:bar_x1] = bar[:, None]
-        strip = Image.fromarray(arr, "P")
-        draw = ImageDraw.Draw(strip)
-        draw.text((fs // 2, int(1.9 * fs)), scale.label, fill=INK, font=self.font)
-        for v, pos in scale.ticks():
-            y = int(round(bottom - pos * (bottom - top)))
-            y = min(max(y, top), bottom - 1)
-            draw.line([(bar_x1, y), (bar_x1 + fs // 3, y)], fill=INK)
-            draw.text((bar_x1 + fs // 2 + 2, y - fs // 2 - 1), _fmt(v), fill=INK, font=self.font)
-        self.strip = np.array(strip)
-        self.strip_width = sw
-
-    def compose(self, image, t=None) -> np.ndarray:
-        from PIL import Image, ImageDraw
-
-        strip = self.strip
-        if t is not None:
-            img = Image.fromarray(self.strip.copy(), "P")
-            ImageDraw.Draw(img).text((self.font_px // 2, self.font_px // 3), f"t = {t * 1e6:.2f} us",
-                                     fill=INK, font=self.font)
-            strip = np.array(img)
-        return np.concatenate([image, strip], axis=1)
