@@ -47,25 +47,46 @@ class Packing:
 
 def hexagonal(width: float, height: float, diameter: float, vacancy_fraction: float = 0.0,
               seed: int = 1) -> Packing:
-    """Triangular packing of equal disks filling [0, width] x [0, height] (m)."""
+    """Triangular packing of equal disks filling [0, width] x [0, height] (m). Its contacts are the
+    lattice's nearest neighbours (`lattice_pairs`), the pairs `touching_pairs` would find, in O(N)."""
     r = diameter / 2
     dy = np.sqrt(3) / 2 * diameter
     rows = int(np.floor((height - diameter) / dy * (1 + 1e-12))) + 1
-    xy = []
+    xy, cols = [], []
     for j in range(rows):
         x_first = r + (diameter / 2 if j % 2 else 0.0)
-        cols = int(np.floor((width - r - x_first) / diameter * (1 + 1e-12))) + 1
-        x = x_first + diameter * np.arange(cols)
-        xy.append(np.column_stack([x, np.full(cols, r + j * dy)]))
+        cols.append(int(np.floor((width - r - x_first) / diameter * (1 + 1e-12))) + 1)
+        x = x_first + diameter * np.arange(cols[-1])
+        xy.append(np.column_stack([x, np.full(cols[-1], r + j * dy)]))
     xy = np.concatenate(xy)
+    pairs = lattice_pairs(np.array(cols))
     if vacancy_fraction > 0:
         rng = np.random.default_rng(seed)
         keep = rng.random(len(xy)) >= vacancy_fraction
         xy = xy[keep]
+        new_index = np.cumsum(keep) - 1
+        pairs = new_index[pairs[np.all(keep[pairs], axis=1)]]
     radius = np.full(len(xy), r)
-    contacts, overlap = touching_pairs(xy, radius)
+    contacts, overlap = _touching(xy, radius, pairs)
     box = (0.0, 0.0, float(np.max(xy[:, 0] + radius)), float(np.max(xy[:, 1] + radius)))
     return Packing(xy=xy, radius=radius, contacts=contacts, overlap=overlap, box=box)
+
+
+def lattice_pairs(cols: np.ndarray) -> np.ndarray:
+    """The nearest-neighbour pairs (i < j) [M, 2], sorted, of `hexagonal`'s lattice with cols[j] grains
+    in row j (numbered row by row): grain c of row j touches c + 1 in its row and, in row j + 1 (odd
+    rows shifted by D/2), c - 1 and c from an even row, c and c + 1 from an odd one."""
+    start = np.concatenate([[0], np.cumsum(cols)])
+    row = np.repeat(np.arange(len(cols)), cols)
+    c = np.arange(start[-1]) - start[row]
+    above = np.minimum(row + 1, len(cols) - 1)
+    up_cols = np.where(row + 1 < len(cols), cols[above], 0)
+    left = c - 1 + row % 2                       # the upper-left neighbour's column in row j + 1
+    # the right, upper-left and upper-right neighbours, where they exist
+    j = np.stack([start[row] + c + 1, start[above] + left, start[above] + left + 1], axis=1)
+    ok = np.stack([c + 1 < cols[row], (left >= 0) & (left < up_cols), left + 1 < up_cols], axis=1)
+    i = np.broadcast_to(np.arange(start[-1])[:, None], j.shape)
+    return np.column_stack([i[ok], j[ok]])
 
 
 def touching_pairs(xy: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,10 +95,14 @@ def touching_pairs(xy: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.n
     pairs = tree.query_pairs(r=2 * radius.max() * (1 + CONTACT_TOLERANCE), output_type="ndarray")
     if len(pairs) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
-    pairs = np.sort(pairs, axis=1)
+    contacts, overlap = _touching(xy, radius, np.sort(pairs, axis=1))
+    order = np.lexsort((contacts[:, 1], contacts[:, 0]))
+    return contacts[order], overlap[order]
+
+
+def _touching(xy: np.ndarray, radius: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate `pairs` (i < j) that touch, and their rest overlaps R_i + R_j - |x_j - x_i| (m)."""
     dist = np.linalg.norm(xy[pairs[:, 1]] - xy[pairs[:, 0]], axis=1)
     reach = radius[pairs[:, 0]] + radius[pairs[:, 1]]
     touching = dist <= reach * (1 + CONTACT_TOLERANCE)
-    pairs, overlap = pairs[touching], np.maximum(reach[touching] - dist[touching], 0.0)
-    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
-    return pairs[order], overlap[order]
+    return pairs[touching], np.maximum(reach[touching] - dist[touching], 0.0)

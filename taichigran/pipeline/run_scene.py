@@ -40,6 +40,7 @@ from taichigran.physics import lattice as theory
 from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
 from taichigran.simulation import model as model_mod
+from taichigran.simulation import spectrum
 from taichigran.simulation.solver import Solver
 from taichigran.version import __version__
 from taichigran.viz.fit_plot import plot_fit
@@ -141,7 +142,7 @@ def prepare(scene):
     """Packing, model, time step and step count, checked: (packing, model, dt, dt_crit, steps, seconds)."""
     t0 = time.perf_counter()
     model = build_model(scene)
-    omega = model.omega_max()              # rad/s, the highest frequency of the model
+    omega = spectrum.omega_max(model, resolve_arch(scene.run.arch))   # rad/s, the model's highest
     dt, dt_crit, steps = time_step(scene, omega)
     check_source(scene, omega, dt, dt_crit)
     check_fit_geometry(scene, model)

@@ -238,25 +238,31 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
     both_i = np.concatenate([i, j])
     both_j = np.concatenate([j, i])
     both_ov = np.concatenate([packing.overlap, packing.overlap])
-    order = np.argsort(both_i, kind="stable")
-    both_i, both_j, both_ov = both_i[order], both_j[order], both_ov[order]
-    counts = np.bincount(both_i, minlength=n)
-    slots = max(int(counts.max()) if len(counts) else 0, 1)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(len(both_i)) - start[both_i]
-    d = packing.xy[both_j] - packing.xy[both_i]
+    d = packing.xy[j] - packing.xy[i]
+    length = np.linalg.norm(d, axis=1)
+    d, length = np.concatenate([d, -d]), np.concatenate([length, length])   # x_i - x_j = -(x_j - x_i)
     angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
-    code = np.mod(np.rint(angle), 6).astype(np.int64)
-    lattice = bool(len(code)) and np.allclose(angle, np.rint(angle), atol=1e-9, rtol=0) \
-        and len(np.unique(both_i * 6 + code)) == len(code)
+    nearest = np.rint(angle)
+    code = nearest.astype(np.int64) % 6
+    lattice = bool(len(code)) and bool(np.all(np.abs(angle - nearest) <= 1e-9)) \
+        and np.bincount(both_i * 6 + code, minlength=6 * n).max() == 1     # one neighbour a direction
     if lattice:
         slots, slot = 6, code
-    neighbour = np.full((n, slots), -1, np.int32)
-    normal = np.zeros((n, slots, 2))
-    overlap = np.zeros((n, slots))
-    neighbour[both_i, slot] = both_j
-    normal[both_i, slot] = d / np.linalg.norm(d, axis=1)[:, None]
-    overlap[both_i, slot] = both_ov + initial_overlap
+    else:                                  # slots in the order of the contact list, per grain
+        order = np.argsort(both_i, kind="stable")
+        both_i, both_j, both_ov, d, length = (x[order] for x in (both_i, both_j, both_ov, d, length))
+        counts = np.bincount(both_i, minlength=n)
+        slots = max(int(counts.max()) if len(counts) else 0, 1)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(len(both_i)) - start[both_i]
+    at = both_i * slots + slot             # flat index of (grain, slot)
+    neighbour = np.full(n * slots, -1, np.int32)
+    normal = np.zeros((n * slots, 2))
+    overlap = np.zeros(n * slots)
+    neighbour[at] = both_j
+    normal[at] = d / length[:, None]
+    overlap[at] = both_ov + initial_overlap
+    neighbour, normal, overlap = neighbour.reshape(n, slots), normal.reshape(n, slots, 2), overlap.reshape(n, slots)
     return neighbour, normal, overlap, lattice
 
 
