@@ -17,7 +17,7 @@ from taichigran.config.fit import MODELS
 from taichigran.config.validate import parse_overrides
 from taichigran.errors import SimulationError, UserError
 from taichigran.io.paths import check_run_folder
-from taichigran.io.runfolder import load_fit
+from taichigran.io.runfolder import load_fit, record_pictures
 from taichigran.physics.absorber import DEFAULT_POWER
 from taichigran.pipeline import absorption, api, bench, inspect_packing, run_scene, sweep
 from taichigran.viz import figures, fit_plot, movie, viewer
@@ -158,8 +158,10 @@ def render_verb(args) -> int:
     check_run_folder(args.run_dir, "render")
     size = {} if args.size is None else {"size": args.size}      # each writer's own default
     if args.format == "html":
-        print(viewer.write_viewer(args.run_dir, fps=args.fps, budget=int(args.budget * 1e6),
-                                  progress=not args.quiet, **size))
+        page = viewer.write_viewer(args.run_dir, fps=args.fps, budget=int(args.budget * 1e6),
+                                   progress=not args.quiet, **size)
+        record_pictures(args.run_dir, {page: {"page": "viewer"}})
+        print(page)
         return 0
     paths = movie.render_run(args.run_dir, field=args.field, fmt=args.format, fps=args.fps,
                              vtk=args.vtk, **size, progress=not args.quiet, scale=args.scale,

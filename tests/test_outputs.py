@@ -180,7 +180,8 @@ def test_a_rerun_replaces_the_whole_run_folder(tmp_path, capsys):
     assert load_fit(out)["made_from"] == {"traces.npz": digest(out / "traces.npz")}
     pictures = __import__("json").loads((out / "pictures.json").read_text())
     assert pictures["made_from"] == {"frames.npz": digest(out / "frames.npz")}
-    assert {p.name for p in out.glob("snapshot_*.png")} | {"movie_vmag.gif"} == set(pictures["files"])
+    assert {p.name for p in out.glob("snapshot_*.png")} | {"movie_vmag.gif", "viewer.html"} \
+        == set(pictures["files"])
     capsys.readouterr()
     # another boundary, neither fit nor pictures: none of the first run's files may stay
     assert main(["scene", str(fitted_scene(tmp_path, "absorbing")), "--out", str(out), "--no-fit",

@@ -413,3 +413,14 @@ def test_movie_frames_stay_fast(tmp_path):
     for k in range(50):
         comp.compose(image, 1e-6 * k)
     assert (time.perf_counter() - t0) / 50 < 0.02             # s per frame, loaded 2-core machine
+
+
+@pytest.mark.parametrize("fps", [1e-6, 1e6, 0.0])
+def test_frame_rates_a_movie_cannot_hold_are_refused_first(tmp_path, capsys, fps):
+    """--fps 1e-6 failed in the GIF encoder after every frame was drawn; 1e6 wrote a 0-delay GIF."""
+    run, _ = make_run(tmp_path / "r", nf=2)
+    before = sorted(p.name for p in run.iterdir())
+    assert cli.main(["render", str(run), "--fps", str(fps), "--size", "48", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--fps" in err[0] and "100" in err[0]
+    assert sorted(p.name for p in run.iterdir()) == before

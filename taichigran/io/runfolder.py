@@ -112,6 +112,11 @@ def save_pictures(run_dir, record: dict, drawn: dict) -> Path:
     return save_json(run_dir / PICTURES, record)
 
 
+def record_pictures(run_dir, drawn: dict) -> Path:
+    """Add pictures drawn from the present frames.npz ({path: how}) to pictures.json."""
+    return save_pictures(run_dir, pictures_record(run_dir), drawn)
+
+
 def digest(path) -> str:
     """sha256 of a file's bytes, "sha256:<hex>": which traces (frames) a fit (picture) was made from."""
     h = hashlib.sha256()

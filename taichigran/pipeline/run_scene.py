@@ -35,7 +35,8 @@ from taichigran.geometry.build import build_packing
 from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
-from taichigran.io.runfolder import Staging, check_new_run_folder, json_safe, load_traces, write_arrays
+from taichigran.io.runfolder import (Staging, check_new_run_folder, json_safe, load_traces, record_pictures,
+                                     write_arrays)
 from taichigran.physics import lattice as theory
 from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
@@ -114,7 +115,9 @@ def derive(out: Path, scene, summary: dict, *, fit: bool, render: bool, progress
     elif render:
         t0 = time.perf_counter()
         render_run(out, progress=progress)
-        write_scene_viewer(out, progress=progress)   # viewer.html (docs/viewer.md)
+        page = write_scene_viewer(out, progress=progress)   # viewer.html (docs/viewer.md)
+        if page is not None:
+            record_pictures(out, {page: {"page": "viewer"}})
         wall["render"] = time.perf_counter() - t0
     save_json(out / "summary.json", summary)
 

@@ -40,6 +40,7 @@ from taichigran.viz.frame import FrameComposer
 from taichigran.viz.raster import FIELDS, ColourScale, Raster, field_values, frame_extent
 
 FORMATS = ("gif", "mp4", "png")
+MIN_FPS, MAX_FPS = 0.01, 100.0     # frames per second a GIF delay (1..65535 centiseconds) can hold
 
 
 def time_label(t: float) -> str:
@@ -230,8 +231,9 @@ def _check_options(fmt, fps, every, vtk) -> None:
     """One-line errors for impossible options, before anything is drawn."""
     if fmt not in FORMATS:
         raise UserError(f"movie format {fmt!r} is not known; choose one of {', '.join(FORMATS)}")
-    if not fps > 0:
-        raise UserError(f"frame rate {fps} must be > 0")
+    if not MIN_FPS <= fps <= MAX_FPS:
+        raise UserError(f"--fps {fps:g}: give {MIN_FPS:g} to {MAX_FPS:g} frames per second (a GIF counts "
+                        "a frame's delay in 1/100 s, 1 to 65535 of them)")
     if int(every) != every or every < 1:
         raise UserError(f"--every {every}: give a whole number of frames >= 1")
     if vtk:
