@@ -11,6 +11,8 @@ name = '{name}'
 [packing]
 width = 6e-3
 height = 4e-3
+[boundary]
+kind = "rigid"
 [source]
 position = [3e-3, 2e-3]
 [[receivers]]
@@ -51,7 +53,7 @@ def test_scene_name_with_a_path_is_refused(tmp_path, monkeypatch, capsys, name):
     before = files_under(tmp_path)
     assert main(["scene", str(path), "--no-render", "--quiet"]) == 2
     err = one_line_error(capsys)
-    assert "name" in err and repr(name) in err
+    assert "name:" in err and (name in err or name.replace("\\", "\\\\") in err)   # as given or escaped
     assert files_under(tmp_path) == before            # nothing written, inside runs/ or outside it
     assert not os.path.exists("/tmp/absolute_escape")
     assert main(["packing", str(path)]) == 2          # the packing verb names its folder the same way
@@ -165,7 +167,7 @@ def test_compare_out_is_checked_before_drawing(tmp_path, monkeypatch, capsys):
 
 def fitted_scene(folder, boundary="rigid"):
     path = folder / f"fitted_{boundary}.toml"
-    path.write_text(SCENE.format(name="fitted").replace("[source]", f'[boundary]\nkind = "{boundary}"\n[source]')
+    path.write_text(SCENE.format(name="fitted").replace('kind = "rigid"', f'kind = "{boundary}"')
                     + '\n[fit]\nmodel = "free"\n')
     return path
 
@@ -216,6 +218,16 @@ def test_an_interrupted_rerun_leaves_one_run(tmp_path, monkeypatch, capsys):
     assert files_under(out) == ["energy.npz", "frames.npz", "summary.json", "traces.npz"]
     assert (out / "traces.npz").read_bytes() != old["traces.npz"]
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_out_that_is_the_current_folder_is_refused(tmp_path, monkeypatch, capsys, no_work):
+    here = tmp_path / "empty"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    for out in (".", str(here), ".."):
+        assert main(["scene", str(scene_file(tmp_path)), "--out", out, "--quiet"]) == 2
+        assert "current folder" in one_line_error(capsys)
+    assert here.is_dir() and files_under(here) == []
 
 
 def test_out_holding_other_files_is_not_replaced(tmp_path, capsys, no_work):

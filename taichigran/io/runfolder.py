@@ -39,6 +39,9 @@ def check_new_run_folder(out) -> Path:
     and if it exists, a run folder (only RUN_FILES: it is replaced as a whole, so nothing else of
     the user's may be in it)."""
     out = check_folder(out, "--out")
+    if Path.cwd().resolve().is_relative_to(out.resolve()):
+        raise UserError(f"--out {out}: is the current folder (or holds it), which a run cannot replace; "
+                        "give a folder of its own, e.g. runs/NAME")
     if out.is_dir():
         foreign = sorted(p.name for p in out.iterdir()
                          if not any(fnmatch.fnmatch(p.name, pat) for pat in RUN_FILES))
