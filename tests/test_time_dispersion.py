@@ -106,11 +106,11 @@ def test_one_oscillator_is_exact(velocity):
 
 def test_lattice_traces_match_the_modal_solution():
     """dt_safety 0.8, 20 us in a rigid box: plain leapfrog traces are wrong by order one; corrected
-    ones match the exact modal solution to 1e-4 six and eight grains from the source."""
+    ones (4 periods of tail) match the exact modal solution to 1e-4 six and eight grains from the source."""
     m, omega, _, exact_at = lattice()
     dt = 0.8 * 2 / omega.max()
     steps = int(20e-6 / dt)
-    t = td.TimeDispersion(dt, omega.max(), F0, DELAY)
+    t = td.TimeDispersion(dt, omega.max(), F0, DELAY, tail_periods=4)     # (the default 2: 2e-4)
     exact = exact_at(np.arange(steps) * dt)
     corrected = t.correct(leapfrog_traces(m, dt, t.source_table(steps + t.extra_steps)), steps)
     plain = leapfrog_traces(m, dt, ricker(np.arange(steps) * dt, F0, DELAY))
@@ -125,7 +125,7 @@ def test_what_limits_it_is_the_source_above_two_over_dt():
     m, omega, shapes, exact_at = lattice(grains=(0, 2))
     dt = 0.8 * 2 / omega.max()
     steps = int(20e-6 / dt)
-    t = td.TimeDispersion(dt, omega.max(), F0, DELAY)
+    t = td.TimeDispersion(dt, omega.max(), F0, DELAY, tail_periods=4)
     exact = exact_at(np.arange(steps) * dt)
     corrected = t.correct(leapfrog_traces(m, dt, t.source_table(steps + t.extra_steps)), steps)
     w = np.linspace(2 / dt, 12 * omega.max(), 40001)        # no mode up there: a smooth spectrum
@@ -137,9 +137,10 @@ def test_what_limits_it_is_the_source_above_two_over_dt():
 
 
 def test_scene_run_with_the_correction(tmp_path):
-    """`[run] time_dispersion = "correct"` end to end on the Taichi solver: corrected traces in
-    traces.npz (the stepped ones beside them), matching the modal solution at dt_safety 0.8; the
-    plain run at the same step is wrong by order one."""
+    """`[run] time_dispersion = "correct"` end to end on the Taichi solver at dt_safety 0.8: the run
+    is stepped with the pre-warped table (velocity_raw: the NumPy reference stepper's to round-off),
+    traces.npz holds the inverse transform of it, which matches the modal solution to the default
+    tail's 1e-3; the plain run at the same step is wrong by order one."""
     receivers = [{"position": [6e-3 + k * D, 4e-3]} for k in (6, 8)]
     runs = {}
     for mode in ("none", "correct"):
@@ -148,15 +149,18 @@ def test_scene_run_with_the_correction(tmp_path):
         summary = run_scene(scene, out, render=False, fit=False, progress=False)
         runs[mode] = (summary, np.load(out / "traces.npz"))
     summary, traces = runs["correct"]
-    m = simulate(make_scene(receivers=receivers, run={"duration": 1e-6})).model
+    sim = simulate(make_scene(receivers=receivers, run={"dt_safety": 0.8, "time_dispersion": "correct"}))
+    m, dt, steps = sim.model, sim.result.dt, summary["steps"]
+    t = td.TimeDispersion.of(dt, 2 / summary["dt_critical"], sim.scene.source)
+    raw = leapfrog_traces(m, dt, t.source_table(summary["time_dispersion"]["steps_stepped"]))
     omega, shapes = modes(m.stiffness_matrix(), m.mass_vector())
-    dofs = np.stack([2 * m.receiver_ids, 2 * m.receiver_ids + 1], axis=1).ravel()
-    exact = modal_traces(omega, shapes, [2 * m.source_id], [1.0], dofs, traces["t"], F0, DELAY)
-    exact = exact.reshape(len(receivers), 2, -1).transpose(0, 2, 1)
+    exact = modal_traces(omega, shapes, [2 * m.source_id], [1.0], 2 * m.receiver_ids, traces["t"], F0, DELAY)
     assert summary["time_dispersion"]["mode"] == "correct" and summary["time_dispersion"]["not_exact"] == []
-    assert traces["velocity_raw"].shape[1] == summary["time_dispersion"]["steps_stepped"] > summary["steps"]
-    assert np.all(rel(traces["velocity"][..., 0], exact[..., 0]) < 1e-4)
-    assert np.all(rel(runs["none"][1]["velocity"][..., 0], exact[..., 0]) > 0.5)
+    assert traces["velocity_raw"].shape[1] == raw.shape[1] > steps
+    assert np.max(abs(traces["velocity_raw"][..., 0] - raw)) < 1e-9 * np.max(abs(raw))
+    assert np.allclose(traces["velocity"][..., 0], t.correct(raw, steps), rtol=0, atol=1e-9 * np.max(abs(raw)))
+    assert np.all(rel(traces["velocity"][..., 0], exact) < 1e-3)
+    assert np.all(rel(runs["none"][1]["velocity"][..., 0], exact) > 0.5)
     assert runs["none"][0]["time_dispersion"] == {"mode": "none"} and "velocity_raw" not in runs["none"][1]
 
 

@@ -95,7 +95,7 @@ class TimeDispersion:
     frequency: float
     delay: float
     taper_start: float = 0.5           # of the band w~(omega_max) .. pi / dt where the inverse taper starts
-    tail_periods: float = 4.0          # source periods recorded past the kept steps, then tapered off
+    tail_periods: float = 2.0          # source periods recorded past the kept steps, then tapered off
     pad: int = 8                       # zero-padding factor of the inverse transform
 
     @classmethod
