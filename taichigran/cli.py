@@ -56,7 +56,8 @@ def add_scene(sub):
     p.add_argument("--precision", choices=scene_mod.PRECISIONS, help="override [run] precision")
     p.add_argument("--duration", type=float, help="override [run] duration (s)")
     _set_option(p)
-    p.add_argument("--no-render", action="store_true", help="skip pictures and movies")
+    p.add_argument("--no-render", action="store_true", help="skip pictures and movies, and the frames "
+                   "they are drawn from unless the scene sets [output] frame_interval")
     p.add_argument("--no-fit", action="store_true", help="skip the [fit] even if the scene has one")
     p.add_argument("--show", action="store_true", help="live window where a display exists")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -70,7 +71,7 @@ def scene_verb(args) -> int:
         if value is not None:
             overrides[key] = value
     run = api.run(args.scene, args.out, render=not args.no_render, fit=not args.no_fit,
-                  progress=not args.quiet, show=args.show, **overrides)
+                  progress=not args.quiet, show=args.show, frames=not args.no_render, **overrides)
     print(run_scene.format_summary(run.summary, run.folder))
     if "fit" in run.summary["wall_time"]:
         print(fit_plot.format_table(load_fit(run.folder)))

@@ -1,16 +1,24 @@
 """Scale (issue 15): set-up linear in grains (lattice contacts in O(N), omega_max by Lanczos on a Taichi
 pass above spectrum.EXACT_UP_TO grains), frames streamed to disk, the run's size known before it starts."""
+import json
 import math
+import zipfile
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 from conftest import make_scene
 
+from taichigran.cli import main
+from taichigran.config import scene as scene_mod
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
+from taichigran.io.frames import FrameArray
+from taichigran.io.runfolder import load_frames
+from taichigran.pipeline.run_scene import prepare, run_scene, simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation import spectrum
+from taichigran.simulation.solver import Solver
 
 D = 0.70e-3
 
@@ -53,3 +61,63 @@ def test_lanczos_omega_max_matches_arpack(tables):
 def test_small_models_keep_the_exact_method():
     m = _model(800)
     assert m.n <= spectrum.EXACT_UP_TO and spectrum.omega_max(m) == m.omega_max()
+
+
+# ----------------------------------------------------------------------------------------------
+# Frames: streamed into frames.npz as the run goes, read back a frame at a time
+
+
+def _scene_file(folder, frame_interval=None):
+    """A small scene file; [output] frame_interval only when given."""
+    output = "" if frame_interval is None else f"[output]\nframe_interval = {frame_interval}\n"
+    path = folder / "small.toml"
+    path.write_text('name = "small"\n[packing]\nwidth = 8e-3\nheight = 6e-3\n[boundary]\nkind = "rigid"\n'
+                    "[source]\nposition = [4e-3, 3e-3]\n[[receivers]]\nposition = [6e-3, 3e-3]\n"
+                    f"[run]\nduration = 6e-6\n{output}")
+    return path
+
+
+def test_frames_stream_to_disk_equal_to_the_frames_in_memory(tmp_path):
+    scene = scene_mod.load(_scene_file(tmp_path, 0.5e-6))
+    out = tmp_path / "run"
+    run_scene(scene, out, render=False, fit=False, progress=False)
+    kept = simulate(scene).result.frames                       # the same run, frames kept in memory
+    with np.load(out / "frames.npz") as z:
+        assert len(z["t"]) == 13 and np.array_equal(z["t"], kept["t"])
+        for name in ("velocity", "displacement"):
+            assert z[name].dtype == np.float32 and np.array_equal(z[name], kept[name])
+    with zipfile.ZipFile(out / "frames.npz") as z:             # stored: frame k at a known offset
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+    lazy = load_frames(out, lazy=True)
+    assert isinstance(lazy["velocity"], FrameArray) and lazy["velocity"].shape == kept["velocity"].shape
+    assert np.array_equal(lazy["velocity"][7], kept["velocity"][7])
+    blocks = [block for _, block in lazy["displacement"].chunks(5)]
+    assert [len(b) for b in blocks] == [5, 5, 3] and np.array_equal(np.concatenate(blocks), kept["displacement"])
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []          # no spool left
+
+
+def test_a_sink_keeps_no_frames_in_memory(tmp_path):
+    class Count:
+        frames = 0
+
+        def add(self, t, velocity, displacement):
+            Count.frames += 1
+
+    scene = scene_mod.load(_scene_file(tmp_path, 1e-6))
+    packing, model, dt, dt_crit, steps, _ = prepare(scene)
+    solver = Solver(model, scene.source, dt=dt, steps=steps, dt_critical=dt_crit, serial=True)
+    result = solver.run(energy_every=steps, frame_every=steps // 4, frame_sink=Count())
+    assert result.frames is None and Count.frames == 5
+
+
+def test_no_render_saves_frames_only_where_the_scene_asks(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["scene", str(_scene_file(tmp_path)), "--out", str(out), "--no-render", "--no-fit",
+                 "--quiet"]) == 0
+    assert not (out / "frames.npz").exists()
+    assert json.loads((out / "summary.json").read_text())["scene"]["output"]["frame_interval"] == 0.0
+    assert main(["scene", str(_scene_file(tmp_path, 2e-6)), "--out", str(out), "--no-render", "--no-fit",
+                 "--quiet"]) == 0
+    assert len(np.load(out / "frames.npz")["t"]) == 4                 # asked for: 0, 2, 4, 6 us
+    run_scene(scene_mod.load(_scene_file(tmp_path)), out, render=False, fit=False, progress=False)
+    assert 75 <= len(np.load(out / "frames.npz")["t"]) <= 151         # the default, duration / 100, in steps

@@ -103,7 +103,7 @@ class Run:
 
 @dataclass(frozen=True)
 class Output:
-    frame_interval: float | None = None   # s between wavefield frames; default duration / 100; 0: none
+    frame_interval: float | None = None   # s between wavefield frames; default duration / 100 (a movie); 0: none
     energy_samples: int = 200             # energy budget samples through the run
 
 
@@ -119,6 +119,7 @@ class Scene:
     output: Output
     fit: Any = None                    # parsed [fit] table (config.fit.FitConfig), or None
     path: str | None = None            # where the scene was read from
+    frames_asked: bool = False         # [output] frame_interval set by the scene (or --set), not defaulted
 
     def to_dict(self) -> dict:
         """The resolved scene (all defaults filled), JSON-ready, units in `units`."""
@@ -208,7 +209,8 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
         if not receivers:
             raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
     return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
-                 receivers=receivers, run=run, output=output, fit=fit, path=where)
+                 receivers=receivers, run=run, output=output, fit=fit, path=where,
+                 frames_asked="frame_interval" in raw.get("output", {}))
 
 
 def scene_name(name: str, where: str) -> str:

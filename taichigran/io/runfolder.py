@@ -15,6 +15,7 @@ import numpy as np
 
 from taichigran.errors import UserError
 from taichigran.io.atomic import save_json, save_npz
+from taichigran.io.frames import open_frames
 from taichigran.io.paths import check_folder
 
 FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
@@ -138,9 +139,10 @@ def write_arrays(run_dir, name: str, **arrays) -> Path:
     return save_npz(Path(run_dir) / name, **arrays)
 
 
-def load_npz(path, keys) -> dict:
+def load_npz(path, keys, lazy=()) -> dict:
     """The arrays ``keys`` of an .npz file as a dict; UserError naming the file if it is missing,
-    unreadable or lacks a key."""
+    unreadable or lacks a key. The arrays named in `lazy` are read frame by frame where they are
+    stored uncompressed (io.frames.FrameArray)."""
     path = Path(path)
     if not path.parent.is_dir():
         raise UserError(f"{path.parent}: no such run folder")
@@ -152,18 +154,22 @@ def load_npz(path, keys) -> dict:
             if missing:
                 raise UserError(f"{path}: missing array(s) {', '.join(missing)}; "
                                 f"expected {', '.join(keys)}")
+            if lazy:
+                return open_frames(path, lazy)
             return {k: z[k] for k in z.files}
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
         raise UserError(f"{path}: not a readable .npz file ({err})") from None
 
 
-def load_frames(run_dir) -> dict:
-    """frames.npz of ``run_dir``, checked for consistent shapes."""
+def load_frames(run_dir, *, lazy: bool = False) -> dict:
+    """frames.npz of ``run_dir``, checked for consistent shapes. `lazy`: velocity and displacement
+    as io.frames.FrameArray, read from disk a frame (or a block of frames) at a time, for renderers
+    that should hold a few frames and not the run's."""
     path = Path(run_dir) / "frames.npz"
     if not path.exists() and (path.parent / "traces.npz").is_file():
         raise UserError(f"{path.parent}: the run saved no frames ([output] frame_interval = 0), so there is "
                         "nothing to draw; run its scene again with --set output.frame_interval=1e-6")
-    f = load_npz(path, FRAME_KEYS)
+    f = load_npz(path, FRAME_KEYS, lazy=("velocity", "displacement") if lazy else ())
     nf, n = len(f["t"]), len(f["xy"])
     want = {"velocity": (nf, n, 2), "displacement": (nf, n, 2), "xy": (n, 2), "radius": (n,),
             "boundary": (n,), "box": (4,)}

@@ -35,6 +35,7 @@ from taichigran.geometry.build import build_packing
 from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
+from taichigran.io.frames import FrameWriter
 from taichigran.io.runfolder import (Staging, check_new_run_folder, json_safe, load_traces, record_pictures,
                                      write_arrays)
 from taichigran.physics import lattice as theory
@@ -69,15 +70,19 @@ class Simulation:
 
 
 def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progress: bool = True,
-              show: bool = False, threads: int | None = None) -> dict:
+              show: bool = False, threads: int | None = None, frames: bool = True) -> dict:
     """Run `scene` and write its run folder `out`, then fit and draw it there; return the summary (also
     in summary.json). The run is written beside `out` and swapped in whole (io.runfolder.Staging): an
-    old run there is replaced, none of its files stays; an interrupted run leaves the old one as it was.
-    The fit and the pictures follow in the new folder (an interrupt there leaves the run without them)."""
+    old run there is replaced, none of its files stays; an interrupted run leaves the old one as it was;
+    the frames stream into it as the run goes (io.frames). The fit and the pictures follow in the new
+    folder (an interrupt there leaves the run without them). `frames` False: frames only where the scene
+    sets [output] frame_interval (its default is for the movie: `scene --no-render` saves none)."""
     out = check_new_run_folder(out)        # before any work: the results must be able to land
-    sim = simulate(scene, progress=progress, threads=threads, show=show)
+    if not (frames or scene.frames_asked):
+        scene = dataclasses.replace(scene, output=dataclasses.replace(scene.output, frame_interval=0.0))
     staging = Staging(out)
     try:
+        sim = simulate(scene, progress=progress, threads=threads, show=show, frames_to=staging.dir)
         write_run(staging.dir, scene, sim)
     except BaseException:
         staging.discard()
@@ -122,9 +127,10 @@ def derive(out: Path, scene, summary: dict, *, fit: bool, render: bool, progress
     save_json(out / "summary.json", summary)
 
 
-def simulate(scene, *, progress: bool = False, threads: int | None = None,
-             show: bool = False) -> Simulation:
-    """Build and run `scene` without writing anything; `show`: a live window where a display exists."""
+def simulate(scene, *, progress: bool = False, threads: int | None = None, show: bool = False,
+             frames_to: Path | None = None) -> Simulation:
+    """Build and run `scene`; `show`: a live window where a display exists. The frames are kept in
+    memory (result.frames), or with `frames_to` written there as frames.npz as the run goes."""
     packing, model, dt, dt_crit, steps, t_model = prepare(scene)
     arch, threads = _arch_and_threads(scene, model, threads)
     t0 = time.perf_counter()
@@ -133,7 +139,7 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None,
                     dt_critical=dt_crit, serial=arch == "cpu" and threads == 1,
                     correction=TimeDispersion.of(dt, 2 / dt_crit, scene.source)
                     if scene.run.time_dispersion == "correct" else None)
-    result = propagate(solver, scene, model, dt, steps, progress=progress, show=show)
+    result = propagate(solver, scene, model, dt, steps, progress=progress, show=show, frames_to=frames_to)
     refuse_unstable(scene, dt, dt_crit)
     summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
     summary["wall_time"] = {"model": t_model, **result.wall,
@@ -208,9 +214,10 @@ def _arch_and_threads(scene, model, threads):
     return arch, threads
 
 
-def propagate(solver, scene, model, dt: float, steps: int, *, progress: bool, show: bool):
-    """The time loop (solver.run), sampling the energy budget and the wavefield frames; `show`: a live
-    window fed with the frames of realisation 0."""
+def propagate(solver, scene, model, dt: float, steps: int, *, progress: bool, show: bool,
+              frames_to: Path | None = None):
+    """The time loop (solver.run), sampling the energy budget and the wavefield frames (in memory, or
+    streamed into `frames_to`/frames.npz); `show`: a live window fed with the frames of realisation 0."""
     energy_every = max(1, steps // scene.output.energy_samples)
     fi = scene.output.frame_interval
     frame_every = max(1, int(round(fi / dt))) if fi else 0
@@ -220,9 +227,18 @@ def propagate(solver, scene, model, dt: float, steps: int, *, progress: bool, sh
         view = LiveView.open(packing.box, packing.xy[:n0], packing.radius[:n0])
         frame_every = frame_every or max(1, steps // 100)
     on_frame = (lambda t, v, u: view.update(t, v[:n0], u[:n0])) if view else None
+    sink = (FrameWriter(frames_to, steps // frame_every + 1, model.grains_per_realisation)
+            if frames_to is not None and frame_every else None)
     try:
-        return solver.run(energy_every=energy_every, frame_every=frame_every,
-                          progress=Progress(scene.name, progress), on_frame=on_frame)
+        result = solver.run(energy_every=energy_every, frame_every=frame_every,
+                            progress=Progress(scene.name, progress), on_frame=on_frame, frame_sink=sink)
+        if sink is not None:
+            sink.close(**frame_statics(model))
+        return result
+    except BaseException:
+        if sink is not None:
+            sink.abort()
+        raise
     finally:
         if view is not None:
             view.close()
@@ -416,12 +432,20 @@ def write_run_folder(out: Path, scene, packing, model, result) -> None:
                  frequency=scene.source.frequency, **({} if result.raw_traces is None else {
                      "velocity_raw": result.raw_traces, "t_raw": np.arange(result.raw_traces.shape[1]) * result.dt}))
     write_arrays(out, "energy.npz", **result.energy)
-    if result.frames is not None:
+    if result.frames is not None:          # kept in memory (simulate without frames_to)
         n0 = model.grains_per_realisation
         write_arrays(out, "frames.npz", t=result.frames["t"], velocity=result.frames["velocity"][:, :n0],
-                     displacement=result.frames["displacement"][:, :n0], xy=packing.xy[:n0],
-                     radius=packing.radius[:n0], boundary=model.boundary[:n0], source_id=model.source_id,
-                     receiver_ids=model.receiver_ids[rec_real == 0], box=np.array(packing.box))
+                     displacement=result.frames["displacement"][:, :n0], **frame_statics(model))
+
+
+def frame_statics(model) -> dict:
+    """What frames.npz holds beside the frames: the grains of realisation 0 (xy, radius, boundary), the
+    source grain, the receivers of realisation 0 and the box."""
+    n0, packing = model.grains_per_realisation, model.packing
+    return {"xy": packing.xy[:n0], "radius": packing.radius[:n0], "boundary": model.boundary[:n0],
+            "source_id": model.source_id,
+            "receiver_ids": model.receiver_ids[model.realisation[model.receiver_ids] == 0],
+            "box": np.array(packing.box)}
 
 
 def format_summary(s: dict, out: Path) -> str:

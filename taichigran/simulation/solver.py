@@ -93,10 +93,13 @@ class Solver:
 
     # --- the time loop
 
-    def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None) -> Result:
+    def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None,
+            frame_sink=None) -> Result:
         """Advance `stepped` steps. Energy samples every `energy_every` steps (also the blow-up check),
         wavefield frames every `frame_every` steps up to `steps` (0: none), each also handed to
-        `on_frame(t, velocity, displacement)` (e.g. a live window)."""
+        `on_frame(t, velocity, displacement)` (e.g. a live window). With `frame_sink` (io.frames.
+        FrameWriter: `add(t, velocity, displacement)`) the frames go there as they are made and the
+        Result holds none; else they are kept in memory."""
         every = max(energy_every, 1)
         stops = set(range(0, self.stepped + 1, every)) | {self.stepped}
         if frame_every:
@@ -112,14 +115,14 @@ class Solver:
             if n % every == 0 or n == self.stepped:
                 self._sample_energy(n, series)
             if frame_every and n % frame_every == 0 and n <= self.steps:
-                self._sample_frame(n, frames, on_frame)
+                self._sample_frame(n, frame_sink or frames, on_frame)
             if progress is not None:
                 progress(n, self.stepped)
         ti.sync()
         first = sum(self._first_launch.values()) - first_before
         wall = {"setup": self.setup_time, "first_launches": first + readers,
                 "time_loop": time.perf_counter() - t_loop - first}
-        return self._result(series, frames if frame_every else None, wall)
+        return self._result(series, frames if frame_every and frame_sink is None else None, wall)
 
     def _compile_readers(self, frame_every: int) -> float:
         """Field readers compile on first use: done before the loop, not counted as loop time."""
@@ -150,12 +153,18 @@ class Solver:
             series[name].append(tally[name])
         self._check(n, tally["kinetic"], tally["potential"], tally["source_work"])
 
-    def _sample_frame(self, n: int, frames: dict, on_frame):
-        frames["t"].append(n * self.dt)
-        frames["displacement"].append(self.state.displacement(n).astype(np.float32))
-        frames["velocity"].append(self.state.velocity().astype(np.float32))
+    def _sample_frame(self, n: int, frames, on_frame):
+        """Frame n (float32) into `frames`: the lists of a run kept in memory, or a frame sink."""
+        t = n * self.dt
+        u = self.state.displacement(n).astype(np.float32)
+        v = self.state.velocity().astype(np.float32)
+        if isinstance(frames, dict):
+            for name, value in (("t", t), ("displacement", u), ("velocity", v)):
+                frames[name].append(value)
+        else:
+            frames.add(t, v, u)
         if on_frame is not None:
-            on_frame(frames["t"][-1], frames["velocity"][-1], frames["displacement"][-1])
+            on_frame(t, v, u)
 
     def _result(self, series: dict, frames: "dict | None", wall: dict) -> Result:
         tally = self.record.read()

@@ -193,7 +193,7 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=800, snapshot_t
     """
     run_dir = check_run_folder(run_dir, "render")
     _check_options(fmt, fps, every, vtk)
-    frames = load_frames(run_dir)
+    frames = load_frames(run_dir, lazy=True)   # frames read from disk as drawn (io.frames)
     record = pictures_record(run_dir)      # pictures.json: which frames.npz the pictures show
     t = frames["t"]
     if snapshot_times is None:

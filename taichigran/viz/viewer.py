@@ -250,7 +250,7 @@ def _page(data: dict) -> str:
 def build_page(run_dir, *, size=512, budget=DEFAULT_BUDGET, fields=VIEW_FIELDS, fps=20) -> tuple[str, dict]:
     """The viewer page of ``run_dir`` as a string, and what it holds (frames, fields, notes, bytes)."""
     run_dir = Path(run_dir)
-    frames = load_frames(run_dir)
+    frames = load_frames(run_dir, lazy=True)   # only the frames the page shows are read
     summary = load_summary(run_dir) if (run_dir / "summary.json").is_file() else {}
     tr = load_traces(run_dir) if (run_dir / "traces.npz").is_file() else None
     raster = Raster(frames["xy"], frames["radius"], frame_extent(frames["xy"], frames["radius"], frames["box"]),
