@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -70,12 +71,19 @@ def scene_verb(args) -> int:
                        ("run.duration", args.duration)):
         if value is not None:
             overrides[key] = value
+    note_defaults(scene_mod.load(args.scene, overrides))
     run = api.run(args.scene, args.out, render=not args.no_render, fit=not args.no_fit,
                   progress=not args.quiet, show=args.show, frames=not args.no_render, **overrides)
     print(run_scene.format_summary(run.summary, run.folder))
     if "fit" in run.summary["wall_time"]:
         print(fit_plot.format_table(load_fit(run.folder)))
     return 0
+
+
+def note_defaults(scene) -> None:
+    """Say on stderr what the scene file left to the defaults that decides the run (scene.defaulted)."""
+    for note in scene.notes:
+        print(f"taichigran: note: {note}", file=sys.stderr)
 
 
 # -- fit, rte ---------------------------------------------------------------------------------------
@@ -183,8 +191,8 @@ def add_compare(sub):
     c.add_argument("run_a", metavar="RUN_A")
     c.add_argument("run_b", metavar="RUN_B")
     c.add_argument("--out", help="output folder (default: RUN_A/../compare_<A>_<B>)")
-    c.add_argument("--time", type=float,
-                   help="snapshot time in s (default: the reflected arrival at Receiver 1)")
+    c.add_argument("--time", type=float, help="snapshot time in s, within both runs' frames (default: the "
+                   "reflected arrival at Receiver 1, as marked in Fig. 4(c))")
     c.set_defaults(func=compare_verb)
 
 
@@ -210,6 +218,7 @@ def add_packing(sub):
 
 def packing_verb(args) -> int:
     scene = scene_mod.load(args.scene, parse_overrides(args.set))
+    note_defaults(scene)
     text, out = inspect_packing.inspect_packing(scene, args.out, cache=not args.no_cache)
     print(text)
     print(f"  wrote {out}")
@@ -369,6 +378,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("taichigran: interrupted; files already written are complete", file=sys.stderr)
         return 130
+    except BrokenPipeError:                    # stdout closed early (| head): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141                             # as a shell reports it: 128 + SIGPIPE
 
 
 if __name__ == "__main__":

@@ -153,6 +153,10 @@ def test_cli_writes_table_and_figure(tmp_path, capsys):
     (["--layer-grains", "0"], "--layer-grains 0: must lie in"),
     (["--layer-damping", "-1"], "--layer-damping -1: must be >= 0"),
     (["--dt-safety", "1.5"], "--dt-safety 1.5: must lie in \\(0, 1\\)"),
+    (["--packing", "rigid.toml", "--duration", "nan"], "--duration nan: must be a time > 0"),
+    (["--packing", "rigid.toml", "--duration", "-1"], "--duration -1: must be a time > 0"),
+    (["--packing", "rigid.toml", "--layer-grains", "0"], "--layer-grains 0: must lie in"),
+    (["--packing", "rigid.toml", "--frequencies", "5e6"], "--frequencies 5e\\+06: must lie in"),
 ])
 def test_cli_errors(args, match, capsys):
     assert main(["absorption", "--no-receiver1", *args]) == 2

@@ -103,3 +103,12 @@ def test_ctrl_c_soon_after_the_start_is_one_line(tmp_path):
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=60)[1].strip().splitlines()
     assert proc.returncode == 130 and len(err) == 1 and "Traceback" not in err[0], err
+
+
+def test_a_closed_stdout_is_no_traceback(tmp_path):
+    """`... | head -1` closes stdout before the last lines: exit quietly (141, as a shell reports it)."""
+    proc = subprocess.Popen([sys.executable, "-m", "taichigran", "rte", str(tmp_path / "rte.png")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()                                  # the reader has gone before anything is printed
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 141 and "Traceback" not in err and "BrokenPipe" not in err, err

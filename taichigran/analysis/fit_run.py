@@ -106,6 +106,7 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     traces, summary = _load_run(run_dir)
     cfg = _resolve_config(run_dir, summary, config, model=model, velocity=velocity, window=window,
                           smoothing=smoothing, fit_absorption=fit_absorption)
+    check_window(cfg.window, traces["t"], run_dir)
     frequency = _source_frequency(traces, summary, run_dir)
     energy, band, warnings = _envelopes(traces, summary, cfg, frequency, run_dir)
     ids, group_energy, members = env.group_average(energy, traces["receiver_group"])
@@ -139,6 +140,15 @@ def _load_run(run_dir: Path):
     if traces["t"].size < 8:
         raise UserError(f"{run_dir / 'traces.npz'}: {traces['t'].size} samples; the fit needs at least 8")
     return traces, summary
+
+
+def check_window(window, t, run_dir) -> None:
+    """A fit window (t0, t1) s that the record holds: t1 no later than its end (0 <= t0 < t1 is checked
+    with the other options, config.fit)."""
+    end = float(t[-1])
+    if window is not None and window[1] > end * (1 + 1e-9):
+        raise UserError(f"{run_dir}: fit window [{window[0]:g}, {window[1]:g}] s: t1 is past the end of the "
+                        f"record, {end:g} s")
 
 
 def _scene(summary) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from taichigran.config.validate import Table
+from taichigran.config.validate import Table, toml_value
 from taichigran.errors import UserError
 
 MODELS = ("auto", "free", "box", "both")
@@ -115,7 +115,7 @@ def _option(tab: Table, key: str, default):
         return value
     if key == "bandpass" and pair and 0 < value[0] < value[1]:
         return (float(value[0]), float(value[1]))
-    tab.fail(key, f"must be {_KEYS[key]}, got {value!r}")
+    tab.fail(key, f"must be {_KEYS[key]}, got {toml_value(value)}")
 
 
 def choose_velocity(choice, available: dict, where: str):

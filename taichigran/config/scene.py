@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from taichigran.config.fit import parse_fit_table
-from taichigran.config.validate import Table, read_toml
+from taichigran.config.validate import Table, read_toml, toml_value
 from taichigran.errors import UserError
 from taichigran.physics import absorber
 
@@ -117,6 +117,7 @@ class Scene:
     receivers: tuple                   # (ReceiverGroup, ...)
     run: Run
     output: Output
+    notes: tuple = ()                  # what the file left to the defaults that decides the run (`defaulted`)
     fit: Any = None                    # parsed [fit] table (config.fit.FitConfig), or None
     path: str | None = None            # where the scene was read from
     frames_asked: bool = False         # [output] frame_interval set by the scene (or --set), not defaulted
@@ -168,6 +169,9 @@ def resolve(name_or_path: str | Path) -> Path:
         if bundled.is_file():
             with resources.as_file(bundled) as real:
                 return Path(real)
+    if p.is_dir():
+        raise UserError(f"{name_or_path}: is a folder, not a scene file (a TOML file; bundled scenes: "
+                        f"{', '.join(bundled_scenes())})")
     raise UserError(f"{name_or_path}: no such scene file (bundled scenes: {', '.join(bundled_scenes())})")
 
 
@@ -208,9 +212,25 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
         fit = parse_fit_table(raw["fit"], where)
         if not receivers:
             raise UserError(f"{where}: [fit] needs at least one [[receivers]] entry to fit")
-    return Scene(name=name, material=material, packing=packing, boundary=boundary, source=source,
+    return Scene(notes=defaulted(raw, where, packing, source, receivers, run),
+                 name=name, material=material, packing=packing, boundary=boundary, source=source,
                  receivers=receivers, run=run, output=output, fit=fit, path=where,
                  frames_asked="frame_interval" in raw.get("output", {}))
+
+
+def defaulted(raw: dict, where: str, packing, source, receivers, run) -> tuple:
+    """What a scene file leaves to the defaults that decides what is simulated, one line each (the verbs
+    say it on stderr): no [packing] or [source] table, no [[receivers]], no [run] duration."""
+    x, y = source.position
+    missing = {"packing": f"a {packing.kind} packing of {packing.width * 1e3:g} x {packing.height * 1e3:g} mm",
+               "source": f"a {source.frequency / 1e3:g} kHz Ricker wavelet of {source.amplitude:g} N at the "
+                         f"centre, ({x * 1e3:g}, {y * 1e3:g}) mm, along +x"}
+    notes = [f"no [{table}]: {what} (the default)" for table, what in missing.items() if table not in raw]
+    if not receivers:
+        notes.append("no [[receivers]]: no traces are recorded (energy and frames only, nothing to fit)")
+    if "duration" not in (raw.get("run") or {}):
+        notes.append(f"no [run] duration: {run.duration * 1e6:g} us (the default)")
+    return tuple(f"{where}: {n}" for n in notes)
 
 
 def scene_name(name: str, where: str) -> str:
@@ -218,7 +238,7 @@ def scene_name(name: str, where: str) -> str:
     '..', '.' and a leading '.' (hidden folders, and the staging folders of a run being written) are
     refused."""
     if any(c in name for c in "/\\\0") or name.startswith("."):
-        raise UserError(f"{where}: name: {name!r} names the run folder (runs/<name>), not a path: no "
+        raise UserError(f"{where}: name: {toml_value(name)} names the run folder (runs/<name>), not a path: no "
                         "'/' or '\\', no '..' and no leading '.'; give a plain name (and --out DIR for "
                         "another place)")
     return name
@@ -279,7 +299,7 @@ def _boundary(raw, where, packing: Packing) -> Boundary:
     if boundary.kind != "layer":
         for key in ("layer_grains", "layer_damping", "layer_power"):
             if key in t.raw:
-                t.fail(key, f"applies to kind = \"layer\" only (kind is {boundary.kind!r})")
+                t.fail(key, f"applies to kind = \"layer\" only (kind is {toml_value(boundary.kind)})")
     elif boundary.layer_grains is not None and boundary.layer_grains > 400:
         t.fail("layer_grains", f"must be <= 400, got {boundary.layer_grains}")
     return boundary
@@ -297,6 +317,9 @@ def _source(raw, where, packing: Packing, boundary: Boundary, material: Material
         direction=t.vector("direction", d.direction, unit=True),
         delay=t.number("delay", None, nonnegative=True),
     )
+    if source.amplitude == 0:
+        t.fail("amplitude", "must not be 0: a source of 0 N sets nothing moving (a negative amplitude flips "
+                            "the pulse)")
     if source.delay is None:
         source = dataclasses.replace(source, delay=1.2 / source.frequency)
     _inside(t, "position", source.position, packing)

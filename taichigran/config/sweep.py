@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from taichigran.config import scene as scene_mod
-from taichigran.config.validate import Table, read_toml
+from taichigran.config.validate import Table, read_toml, toml_value
 from taichigran.errors import UserError
 
 TOP_KEYS = ("name", "scene", "out", "fit", "grid", "set")
@@ -81,7 +81,7 @@ def _grid(top: Table) -> tuple[dict, dict]:
     fixed = _dotted(Table(raw.get("set", {}), top.where, "set", tuple(raw.get("set", {}))))
     for key, values in grid.items():
         if not isinstance(values, list):
-            t.fail(key, f"must be a list of values, got {values!r}")
+            t.fail(key, f"must be a list of values, got {toml_value(values)}")
         if not values:
             t.fail(key, "empty list; give at least one value")
         if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
@@ -116,9 +116,9 @@ def _check_scenes(sweep: Sweep) -> None:
             try:
                 scene_mod.load(sweep.scene, {**sweep.fixed, key: v})
             except UserError as err:
-                raise UserError(f"{sweep.path}: [grid] {key} = {v!r}: {err}") from None
+                raise UserError(f"{sweep.path}: [grid] {key} = {toml_value(v)}: {err}") from None
     for point in sweep.points():
         try:
             scene_mod.load(sweep.scene, {**sweep.fixed, **point})
         except UserError as err:
-            raise UserError(f"{sweep.path}: point {point}: {err}") from None
+            raise UserError(f"{sweep.path}: point {toml_value(point)}: {err}") from None

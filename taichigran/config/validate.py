@@ -2,11 +2,13 @@
 
 Every configuration file (scene, ``[fit]`` table, sweep file) is read by ``read_toml`` and checked
 through ``Table``: an unknown key, a wrong type or an impossible value raises ``UserError`` with one
-line ``FILE: [TABLE] KEY: what is allowed, got VALUE``, never a traceback. ``parse_overrides`` turns
+line ``FILE: [TABLE] KEY: what is allowed, got VALUE`` (the value as TOML writes it, ``toml_value``),
+never a traceback. ``parse_overrides`` turns
 ``--set TABLE.KEY=VALUE`` items into the dotted-key overrides that ``scene.load`` applies.
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -49,6 +51,21 @@ def parse_overrides(items) -> dict:
     return out
 
 
+def toml_value(value) -> str:
+    """`value` as TOML writes it (true, "text", [1, 2], { a = 1 }, nan), for messages about a file."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)                      # a TOML basic string
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(map(toml_value, value)) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + " }"
+    if hasattr(value, "isoformat"):                   # TOML dates and times
+        return value.isoformat()
+    return repr(value) if isinstance(value, float) else str(value)
+
+
 def _is_number(value) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
 
@@ -63,7 +80,7 @@ class Table:
     def __init__(self, raw: Any, where: str, table: str, allowed: tuple[str, ...]):
         self.where, self.table = where, table
         if not isinstance(raw, dict):
-            self.fail("", f"must be a table, got {type(raw).__name__}")
+            self.fail("", f"must be a table, got {toml_value(raw)}")
         unknown = sorted(set(raw) - set(allowed))
         if unknown:
             self.fail(unknown[0], f"unknown key; allowed: {', '.join(allowed)}")
@@ -78,13 +95,13 @@ class Table:
             return default
         value = self.raw[key]
         if not _is_number(value):
-            self.fail(key, f"must be a number, got {value!r}")
+            self.fail(key, f"must be a number, got {toml_value(value)}")
         if positive and value <= 0:
-            self.fail(key, f"must be > 0, got {value!r}")
+            self.fail(key, f"must be > 0, got {toml_value(value)}")
         if nonnegative and value < 0:
-            self.fail(key, f"must be >= 0, got {value!r}")
+            self.fail(key, f"must be >= 0, got {toml_value(value)}")
         if maximum is not None and value > maximum:
-            self.fail(key, f"must be <= {maximum}, got {value!r}")
+            self.fail(key, f"must be <= {maximum}, got {toml_value(value)}")
         return float(value)
 
     def integer(self, key, default, *, minimum=None):
@@ -92,16 +109,16 @@ class Table:
             return default
         value = self.raw[key]
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(key, f"must be an integer, got {value!r}")
+            self.fail(key, f"must be an integer, got {toml_value(value)}")
         if minimum is not None and value < minimum:
-            self.fail(key, f"must be >= {minimum}, got {value!r}")
+            self.fail(key, f"must be >= {minimum}, got {toml_value(value)}")
         return value
 
     def boolean(self, key, default):
         if key not in self.raw:
             return default
         if not isinstance(self.raw[key], bool):
-            self.fail(key, f"must be true or false, got {self.raw[key]!r}")
+            self.fail(key, f"must be true or false, got {toml_value(self.raw[key])}")
         return self.raw[key]
 
     def choice(self, key, default, allowed):
@@ -109,14 +126,14 @@ class Table:
             return default
         value = self.raw[key]
         if value not in allowed:
-            self.fail(key, f"must be one of {', '.join(allowed)}; got {value!r}")
+            self.fail(key, f"must be one of {', '.join(allowed)}; got {toml_value(value)}")
         return value
 
     def string(self, key, default, *, what="a non-empty string"):
         if key not in self.raw:
             return default
         if not isinstance(self.raw[key], str) or not self.raw[key]:
-            self.fail(key, f"must be {what}, got {self.raw[key]!r}")
+            self.fail(key, f"must be {what}, got {toml_value(self.raw[key])}")
         return self.raw[key]
 
     def vector(self, key, default, *, unit=False):
@@ -125,7 +142,7 @@ class Table:
             return default
         value = self.raw[key]
         if not isinstance(value, list) or len(value) != 2 or not all(map(_is_number, value)):
-            self.fail(key, f"must be a list of two numbers [x, y], got {value!r}")
+            self.fail(key, f"must be a list of two numbers [x, y], got {toml_value(value)}")
         x, y = float(value[0]), float(value[1])
         if unit:
             norm = math.hypot(x, y)

@@ -51,12 +51,20 @@ def check_folder(path, what: str = "--out", given=None) -> Path:
     return path
 
 
+def not_a_run_folder(path) -> UserError:
+    """The one-line error for a run folder that is not there: nothing, or a file (a scene file, maybe)."""
+    path = Path(path)
+    if not path.exists():
+        return UserError(f"{path}: no such run folder")
+    hint = f"; to run the scene: python -m taichigran scene {path}" if path.suffix == ".toml" else ""
+    return UserError(f"{path}: is a file, not a run folder (the folder a scene's run writes){hint}")
+
+
 def check_run_folder(run_dir, what: str) -> Path:
     """An existing run folder that `what` (e.g. "render") writes into: a folder, and writable."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: no such run folder" if not run_dir.exists() else
-                        f"{run_dir}: is a file, not a run folder")
+        raise not_a_run_folder(run_dir)
     if not writable(run_dir):
         raise UserError(f"{run_dir}: the run folder is not writable (permissions or a read-only file "
                         f"system), so {what} cannot write its files there")

@@ -16,7 +16,7 @@ import numpy as np
 from taichigran.errors import UserError
 from taichigran.io.atomic import save_json, save_npz
 from taichigran.io.frames import open_frames
-from taichigran.io.paths import check_folder
+from taichigran.io.paths import check_folder, not_a_run_folder
 
 FRAME_KEYS = ("t", "velocity", "displacement", "xy", "radius", "boundary", "source_id",
               "receiver_ids", "box")
@@ -145,7 +145,7 @@ def load_npz(path, keys, lazy=()) -> dict:
     stored uncompressed (io.frames.FrameArray)."""
     path = Path(path)
     if not path.parent.is_dir():
-        raise UserError(f"{path.parent}: no such run folder")
+        raise not_a_run_folder(path.parent)
     if not path.is_file():
         raise UserError(f"{path}: not found (is {path.parent} a finished run folder?)")
     try:
@@ -209,7 +209,7 @@ def load_fit(run_dir) -> dict:
 def _load_json(path: Path) -> dict:
     """A JSON object from a run folder; UserError naming the file if it is missing or not one."""
     if not path.parent.is_dir():
-        raise UserError(f"{path.parent}: no such run folder")
+        raise not_a_run_folder(path.parent)
     if not path.is_file():
         raise UserError(f"{path}: not found (is {path.parent} a finished run folder?)")
     try:

@@ -366,13 +366,19 @@ def measure_packing(scene_name: str, *, frequencies=None, duration: float = 60e-
     layers of 20, 30 and the default grains (or `layer_grains`); written to OUT/absorption_<scene>.json.
     Returns the table as text and the paths written."""
     scene = scene_mod.load(scene_name)
+    if not (math.isfinite(duration) and duration > 0):
+        raise UserError(f"--duration {duration:g}: must be a time > 0 in s")
+    _check(layer_grains=layer_grains, layer_damping=None, layer_power=absorber.DEFAULT_POWER, dt_safety=None)
+    k, m, _ = grains(scene.material)
+    frequencies = _within("--frequencies", frequencies or (200e3, 400e3), 1.0,
+                          lattice.omega_max(k, m) / (2 * math.pi), "Hz")
     name = f"absorption_{scene.name}.json"
     json_path = check_file(json_path or check_folder(out, "--out") / name, "--json", name)
     distance = min(7e-3, 0.3 * min(scene.packing.width, scene.packing.height))
     layers = (layer_grains,) if layer_grains else (20, 30, None)
     report = Progress("absorption", progress)
     results = []
-    for f in frequencies or (200e3, 400e3):
+    for f in frequencies:
         report.say(f"Receiver 1 in {scene.name} ({scene.packing.kind}), {f / 1e3:g} kHz, {duration * 1e6:g} us")
         results.append(receiver1_scene(scene, f, duration=duration, distance=distance, layers=layers))
     path = save_json(json_path, {"receiver1": results})

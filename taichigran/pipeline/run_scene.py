@@ -100,7 +100,8 @@ def write_run(folder: Path, scene, sim: Simulation) -> None:
     write_run_folder(folder, scene, sim.packing, sim.model, sim.result)
     wall["write"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    summary["coherent"] = measure_run(load_traces(folder), summary["scene"], summary["theory"], summary["box"])
+    summary["coherent"] = (measure_run(load_traces(folder), summary["scene"], summary["theory"], summary["box"])
+                           if scene.receivers else None)          # no receivers, no traces to measure
     wall["coherent"] = time.perf_counter() - t0
     save_json(folder / "summary.json", summary)
 

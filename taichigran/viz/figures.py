@@ -6,7 +6,8 @@
 - Fig. 4(c) (``fig4c_receiver1.png``): x velocity (m/s) of Receiver 1 (the receiver in the source's
   +x direction) of both runs against time (µs), with the reflected arrival marked: the first time the
   two traces differ by more than ``5 %`` of the first run's peak (same medium, different boundary:
-  before the reflection arrives they agree).
+  before the reflection arrives they agree); and the time of the snapshots (a), (b), by default the
+  reflected arrival.
 
 Inputs per run folder: ``frames.npz``, ``traces.npz`` (``t`` [nt] s, ``velocity`` [n_rec, nt, 2] m/s,
 ``receiver_grain_xy`` [n_rec, 2] m, ``source_xy`` [2] m) and optionally ``summary.json`` (boundary kind
@@ -15,6 +16,7 @@ for the panel titles).
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -103,8 +105,9 @@ def _panel(ax, frames, k, scale, size):
 def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="linear") -> list[Path]:
     """Fig. 4(a)/(b) and 4(c) for runs ``run_a`` (e.g. rigid) and ``run_b`` (e.g. absorbing).
 
-    time: snapshot time in s; default: the first frame at which the two wavefields differ by half
-    their norm (same grains), else the reflected arrival at Receiver 1, else mid-record.
+    time: snapshot time in s, within the frames of both runs (UserError otherwise); default: the
+    reflected arrival at Receiver 1 (marked in Fig. 4(c)), else the first frame at which the two
+    wavefields differ by half their norm (same grains), else mid-record.
     scale: colour scale of |v| ("linear", 0 .. 99.5th percentile of both runs, or "log").
     out_dir: default ``<run_a>/../compare_<a>_<b>``. Returns the two PNG paths.
     """
@@ -123,13 +126,25 @@ def compare_runs(run_a, run_b, out_dir=None, *, time=None, size=800, scale="line
     ib = receiver_one(tb["receiver_grain_xy"], tb["source_xy"])
     va, vb = ta["velocity"][ia, :, 0], tb["velocity"][ib, :, 0]
     t_refl = reflected_arrival(ta["t"], va, tb["t"], vb)
-    t_snap = time
+    if time is not None:
+        check_time(time, fa["t"], fb["t"])
+    t_snap = time if time is not None else t_refl if t_refl is not None else divergence_time(fa, fb)
     if t_snap is None:
-        t_snap = divergence_time(fa, fb)
-    if t_snap is None:
-        t_snap = t_refl if t_refl is not None else 0.5 * (fa["t"][0] + fa["t"][-1])
+        t_snap = 0.5 * (fa["t"][0] + fa["t"][-1])
     return [_fig4ab(fa, fb, t_snap, names, scale, size, out_dir / "fig4ab_wavefield.png"),
-            _fig4c(ta["t"], va, tb["t"], vb, t_refl, names, out_dir / "fig4c_receiver1.png")]
+            _fig4c(ta["t"], va, tb["t"], vb, t_refl, t_snap, names, out_dir / "fig4c_receiver1.png")]
+
+
+def check_time(time: float, *frame_times) -> None:
+    """A snapshot time (s) that the frames of every run hold, to half a frame interval; else UserError."""
+    lo, hi = max(float(t[0]) for t in frame_times), min(float(t[-1]) for t in frame_times)
+    half = 0.5 * min(float(np.median(np.diff(t))) if len(t) > 1 else 0.0 for t in frame_times)
+    span = f"the frames of both runs span {lo:g} to {hi:g} s"
+    if not math.isfinite(time):
+        raise UserError(f"compare --time {time:g}: give a time in s; {span}")
+    if time < lo - half or time > hi + half:
+        where = "before the first" if time < lo else "after the last"
+        raise UserError(f"compare --time {time:g}: {where} frame; {span}")
 
 
 def _load_traces(run: Path) -> dict:
@@ -165,8 +180,9 @@ def _fig4ab(fa, fb, t_snap, names, scale, size, path) -> Path:
     return written
 
 
-def _fig4c(t_a, va, t_b, vb, t_refl, names, path) -> Path:
-    """Fig. 4(c): Receiver 1 velocity v_x (m/s) of both runs against time (µs), the reflection marked."""
+def _fig4c(t_a, va, t_b, vb, t_refl, t_snap, names, path) -> Path:
+    """Fig. 4(c): Receiver 1 velocity v_x (m/s) of both runs against time (µs), the reflection and the
+    time of the snapshots (a), (b) marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -183,6 +199,7 @@ def _fig4c(t_a, va, t_b, vb, t_refl, names, path) -> Path:
                     xytext=(t_refl * us + 0.04 * (t_a[-1] - t_a[0]) * us, 1.22 * peak),
                     ha="left", va="center", arrowprops=dict(arrowstyle="->", color="0.3"),
                     fontsize=9)
+    ax.axvline(t_snap * us, color="tab:blue", lw=0.8, ls="--", label=f"snapshots (a), (b): {t_snap * us:.1f} µs")
     ax.set_ylim(-1.35 * peak, 1.35 * peak)
     ax.set_xlim(max(t_a[0], t_b[0]) * us, min(t_a[-1], t_b[-1]) * us)
     ax.set_xlabel("t (µs)")
