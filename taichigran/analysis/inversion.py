@@ -159,7 +159,7 @@ def fit(t, energy, *, velocity, distance=None, source=None, receiver=None, box=N
                   cumulative=None if green is None else green.cumulative)
     # 3. l: scan and bounded search over ln l
     if bounds is None and green is not None:
-        bounds = green.bounds(direct, v, float(prob.edges[0][-1]))
+        bounds = green.bounds(np.concatenate([d for d, _ in geo]), v, float(prob.edges[0][-1]))
     if bounds is None:
         bounds = (1e-3 * direct.min(), 1e2 * max(direct.max(), v * (tf[-1] - tf[0])))
     scan = _search(prob, bounds, fit_absorption)
