@@ -15,7 +15,8 @@ def _finite(x):
 
 def plot_map(path, rows) -> None:
     """Draw the map of `rows` into `path` (PNG): left, l (mm) against L (mm) per frequency; right,
-    l_ext (mm) against frequency (kHz), an arrow up where only a lower bound exists."""
+    l_ext (mm) against frequency (kHz), an arrow up where only a lower bound exists, "not measured"
+    where the coherent wave does not stand above the noise at two distances."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -33,7 +34,10 @@ def plot_map(path, rows) -> None:
         err = [[l - lo * 1e3 for l, (lo, _) in zip(ls, iv)], [hi * 1e3 - l for l, (_, hi) in zip(ls, iv)]]
         ax.errorbar(d, ls, yerr=err, marker="o", capsize=3, color=colour, label=f"{f / 1e3:.0f} kHz")
         first = next((r for r in rows if r["frequency"] == f), None)
-        if first and first["l_ext_interval"] and _finite(first["l_ext_interval"][0]):
+        if not (first and first["l_ext_interval"] and _finite(first["l_ext_interval"][0])):
+            bx.text(f / 1e3, 0.05, "not\nmeasured", transform=bx.get_xaxis_transform(), ha="center",
+                    fontsize=8, color="0.3")
+        else:
             lo, hi = first["l_ext_interval"]           # high None (JSON) or inf: a lower bound
             top = hi * 1e3 if _finite(hi) else None
             value = first["l_ext"] * 1e3 if first["l_ext_finite"] and _finite(first["l_ext"]) else None
@@ -46,6 +50,7 @@ def plot_map(path, rows) -> None:
            title="scalar RTE, free space: l against distance")
     ax.legend(fontsize=8)
     bx.set(xlabel="source frequency (kHz)", ylabel="coherent l_ext (mm)", yscale="log",
-           title="coherent field: extinction length")
+           title="coherent field: extinction length", xticks=[f / 1e3 for f in freqs])
+    bx.set_xlim(min(freqs) / 1e3 - 40, max(freqs) / 1e3 + 40)
     save_figure(fig, path, dpi=110)
     plt.close(fig)
