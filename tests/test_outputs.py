@@ -252,3 +252,32 @@ def test_pictures_of_other_frames_are_removed(tmp_path):
     assert [p.name for p in written] == ["snapshot_vmag_0us.png"]
     assert sorted(p.name for p in run.glob("*.png")) + sorted(p.name for p in run.glob("*.gif")) \
         == ["snapshot_vmag_0us.png"]                        # the movie and snapshots of the old frames went
+
+
+def test_an_interrupted_render_records_what_it_drew(tmp_path, monkeypatch):
+    """Ctrl-C during `render`: the snapshots already drawn are in pictures.json with how they were
+    drawn (here the log scale), not listed under the earlier render's options."""
+    import json
+
+    from test_render import make_run
+
+    from taichigran.viz import movie
+
+    run, _ = make_run(tmp_path / "r", nf=4)
+    movie.render_run(run, size=48, progress=False, snapshot_times=[0.0, 12e-6])
+    real = movie.save_png
+    calls = []
+
+    def interrupt_at_the_second(*args):      # Ctrl-C once the first snapshot is written
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(real(*args))
+        return calls[-1]
+
+    monkeypatch.setattr(movie, "save_png", interrupt_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        movie.render_run(run, size=48, progress=False, snapshot_times=[0.0, 12e-6], scale="log")
+    files = json.loads((run / "pictures.json").read_text())["files"]
+    assert files["snapshot_vmag_0us.png"]["scale"] == "log"          # redrawn before the interrupt
+    assert files["snapshot_vmag_12us.png"]["scale"] == "linear"       # still the first render's
+    assert files["movie_vmag.gif"]["scale"] == "linear" and not list(run.glob(".*"))

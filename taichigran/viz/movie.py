@@ -214,16 +214,18 @@ def render_run(run_dir, *, field="vmag", fmt="gif", fps=20, size=800, snapshot_t
             fmt = "gif"
         writer = MovieWriter(run_dir / f"movie_{field}.{fmt}", sc.palette(), fps)
     movie_ks = set(range(0, len(t), int(every))) if movie else set()
+    how = {"field": field, "scale": sc.kind, "vmin": sc.vmin, "vmax": sc.vmax, "cmap": sc.cmap, "size": size}
+    written = []
     try:
-        written = _draw_frames(run_dir, frames, field, composer, snaps, movie_ks, writer, progress)
+        _draw_frames(run_dir, frames, field, composer, snaps, movie_ks, writer, progress, written)
+        if vtk:
+            written += write_vtk_series(run_dir, frames, progress=progress)
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
-    if vtk:
-        written += write_vtk_series(run_dir, frames, progress=progress)
-    how = {"field": field, "scale": sc.kind, "vmin": sc.vmin, "vmax": sc.vmax, "cmap": sc.cmap, "size": size}
-    save_pictures(run_dir, record, {p: how for p in written})
+    finally:                               # what was drawn, even when interrupted
+        save_pictures(run_dir, record, {p: how for p in written})
     return written
 
 
@@ -250,14 +252,14 @@ def _title(run_dir: Path, field: str) -> str:
     return f"{name}: {FIELDS[field][0]}"
 
 
-def _draw_frames(run_dir, frames, field, comp, snaps, movie_ks, writer, progress) -> list[Path]:
+def _draw_frames(run_dir, frames, field, comp, snaps, movie_ks, writer, progress, written) -> None:
     """Colour each frame that a snapshot or the movie needs: snapshots saved as PNG, movie frames
-    queued to `writer` (closed at the end); a frame counter on a terminal, one summary line in a log."""
+    queued to `writer` (closed at the end), each file appended to `written` once it is complete; a
+    frame counter on a terminal, one summary line in a log."""
     t = frames["t"]
     sc, raster = comp.scale, comp.raster
     palette = sc.palette()
     ks = sorted(movie_ks | set(snaps)) if movie_ks else snaps
-    written = []
     t0 = time.perf_counter()
     live = progress and sys.stderr.isatty()
     shown = busy = 0.0
@@ -280,4 +282,3 @@ def _draw_frames(run_dir, frames, field, comp, snaps, movie_ks, writer, progress
         print(f"{chr(13) if live else ''}render: {len(ks)} frames of {raster.n} grains at {w}x{h} px, "
               f"{1e3 * busy / max(len(ks), 1):.1f} ms/frame to colour, "
               f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)
-    return written
