@@ -36,8 +36,7 @@ from taichigran.geometry.disorder import statistics
 from taichigran.geometry.packing import Packing
 from taichigran.io.atomic import save_json
 from taichigran.io.frames import FrameWriter
-from taichigran.io.runfolder import (Staging, check_new_run_folder, json_safe, load_traces, record_pictures,
-                                     write_arrays)
+from taichigran.io.runfolder import Staging, check_new_run_folder, json_safe, load_traces, record_pictures, write_arrays
 from taichigran.physics import lattice as theory
 from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
