@@ -325,7 +325,7 @@ def add_bench(sub):
                    "--out media refreshes the committed figures)")
     p.add_argument("--json", type=Path, help="figures as JSON (default OUT/bench.json)")
     p.add_argument("--chart", type=Path, help="speed against accuracy chart (default OUT/speed_accuracy.png)")
-    p.add_argument("--skip", nargs="*", default=[], choices=["throughput", "accuracy", "scenes"])
+    p.add_argument("--skip", nargs="*", default=[], choices=["throughput", "accuracy", "scenes", "scale"])
     p.add_argument("--frontier", metavar="SCENE", help="instead: trace and envelope error of SCENE against "
                    "the time-continuous answer, plain and with [run] time_dispersion = \"correct\", per "
                    "dt_safety (a Markdown table; docs/time_dispersion.md)")

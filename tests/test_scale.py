@@ -2,6 +2,9 @@
 pass above spectrum.EXACT_UP_TO grains), frames streamed to disk, the run's size known before it starts."""
 import json
 import math
+import shutil
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
@@ -16,8 +19,8 @@ from taichigran.geometry.build import build_packing
 from taichigran.io.frames import FrameArray
 from taichigran.io.runfolder import load_frames
 from taichigran.pipeline.run_scene import prepare, run_scene, simulate
+from taichigran.simulation import footprint, spectrum
 from taichigran.simulation import model as model_mod
-from taichigran.simulation import spectrum
 from taichigran.simulation.solver import Solver
 
 D = 0.70e-3
@@ -60,7 +63,7 @@ def test_lanczos_omega_max_matches_arpack(tables):
 
 def test_small_models_keep_the_exact_method():
     m = _model(800)
-    assert m.n <= spectrum.EXACT_UP_TO and spectrum.omega_max(m) == m.omega_max()
+    assert m.n <= spectrum.EXACT_PER_REALISATION and spectrum.omega_max(m) == m.omega_max()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -121,3 +124,59 @@ def test_no_render_saves_frames_only_where_the_scene_asks(tmp_path, capsys):
     assert len(np.load(out / "frames.npz")["t"]) == 4                 # asked for: 0, 2, 4, 6 us
     run_scene(scene_mod.load(_scene_file(tmp_path)), out, render=False, fit=False, progress=False)
     assert 75 <= len(np.load(out / "frames.npz")["t"]) <= 151         # the default, duration / 100, in steps
+
+
+# ----------------------------------------------------------------------------------------------
+# The run's size, before it is built
+
+
+def test_a_run_too_big_for_memory_is_refused_in_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(footprint, "available_memory", lambda: 8e9)
+    out = tmp_path / "run"
+    code = main(["scene", str(_scene_file(tmp_path)), "--out", str(out), "--set", "packing.width=10",
+                 "--set", "packing.height=10", "--set", "source.position=[4e-3, 3e-3]", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert "2.36e+08 grains" in err[0] and "GB of memory" in err[0] and "[packing] width and height" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["small.toml"]          # nothing written
+
+
+def test_a_run_folder_too_big_for_the_disk_is_refused_in_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(footprint.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(1e12, 1e12, 1e5))
+    code = main(["scene", str(_scene_file(tmp_path, 1e-8)), "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "of disk" in err[0] and "[output] frame_interval" in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["small.toml"]
+
+
+def test_the_header_says_the_size_before_the_run(tmp_path, capsys):
+    assert main(["scene", str(_scene_file(tmp_path, 1e-6)), "--out", str(tmp_path / "run"), "--no-render",
+                 "--no-fit"]) == 0
+    first = capsys.readouterr().err.splitlines()[0]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    size = footprint.estimate(scene_mod.load(_scene_file(tmp_path, 1e-6)))
+    assert first.startswith("small: about") and "steps" in first and "memory about" in first and "disk" in first
+    assert size.grains == summary["grains"] and size.frames == 7
+    assert abs(size.steps / summary["steps"] - 1) < 0.05     # the lattice's omega_max, not the model's own
+
+
+PEAK = """
+import json, sys
+from taichigran.config import scene as scene_mod
+from taichigran.pipeline.run_scene import run_scene
+from taichigran.simulation import footprint
+scene = scene_mod.load(sys.argv[1])
+run_scene(scene, sys.argv[2], render=False, fit=False, progress=False)
+print(json.dumps([footprint.estimate(scene).peak_memory, footprint.peak_memory()]))
+"""
+
+
+def test_the_memory_estimate_is_within_a_factor_1_5_of_the_peak(tmp_path):
+    """A 2e4-grain lattice run in a process of its own: estimate against its peak resident memory."""
+    path = _scene_file(tmp_path, 1e-6)
+    path.write_text(path.read_text().replace("width = 8e-3\nheight = 6e-3", "width = 0.1\nheight = 0.12"))
+    proc = subprocess.run([sys.executable, "-c", PEAK, str(path), str(tmp_path / "run")], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    estimate, peak = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert 1 / 1.5 < estimate / peak < 1.5

@@ -51,13 +51,12 @@ def hexagonal(width: float, height: float, diameter: float, vacancy_fraction: fl
     lattice's nearest neighbours (`lattice_pairs`), the pairs `touching_pairs` would find, in O(N)."""
     r = diameter / 2
     dy = np.sqrt(3) / 2 * diameter
-    rows = int(np.floor((height - diameter) / dy * (1 + 1e-12))) + 1
-    xy, cols = [], []
-    for j in range(rows):
+    cols = lattice_rows(width, height, diameter)
+    xy = []
+    for j, count in enumerate(cols):
         x_first = r + (diameter / 2 if j % 2 else 0.0)
-        cols.append(int(np.floor((width - r - x_first) / diameter * (1 + 1e-12))) + 1)
-        x = x_first + diameter * np.arange(cols[-1])
-        xy.append(np.column_stack([x, np.full(cols[-1], r + j * dy)]))
+        x = x_first + diameter * np.arange(count)
+        xy.append(np.column_stack([x, np.full(count, r + j * dy)]))
     xy = np.concatenate(xy)
     pairs = lattice_pairs(np.array(cols))
     if vacancy_fraction > 0:
@@ -70,6 +69,14 @@ def hexagonal(width: float, height: float, diameter: float, vacancy_fraction: fl
     contacts, overlap = _touching(xy, radius, pairs)
     box = (0.0, 0.0, float(np.max(xy[:, 0] + radius)), float(np.max(xy[:, 1] + radius)))
     return Packing(xy=xy, radius=radius, contacts=contacts, overlap=overlap, box=box)
+
+
+def lattice_rows(width: float, height: float, diameter: float) -> list[int]:
+    """Grains in each row of `hexagonal`'s lattice (before vacancies): its size, known before it is built."""
+    r, dy = diameter / 2, np.sqrt(3) / 2 * diameter
+    rows = int(np.floor((height - diameter) / dy * (1 + 1e-12))) + 1
+    return [int(np.floor((width - r - (r + (diameter / 2 if j % 2 else 0.0))) / diameter * (1 + 1e-12))) + 1
+            for j in range(rows)]
 
 
 def lattice_pairs(cols: np.ndarray) -> np.ndarray:

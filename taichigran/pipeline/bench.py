@@ -34,6 +34,7 @@ from taichigran.geometry.build import build_packing
 from taichigran.io.atomic import save_json
 from taichigran.io.paths import check_file, check_folder, check_image
 from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
+from taichigran.pipeline.scale import run_scale, scale_table
 from taichigran.simulation import model as model_mod
 from taichigran.simulation import reference
 from taichigran.simulation.solver import Solver
@@ -310,6 +311,9 @@ def run(*, quick=False, arch="cpu", skip=(), progress=print) -> dict:
                                           sizes=ACCURACY_GRAINS[:1] if quick else ACCURACY_GRAINS)
     if "scenes" not in skip:
         result["scenes"] = run_scenes(progress)
+    if "scale" not in skip:                # set-up, packing and peak memory against grains (pipeline.scale)
+        result["scale"] = run_scale(lattice=sizes, random=(1_000,) if quick else (1_000, 10_000), arch=arch,
+                                    progress=progress)
     return result
 
 
@@ -334,6 +338,8 @@ def table(result: dict) -> str:
         for r in result["scenes"]:
             ph = ", ".join(f"{k} {v:.2f}" for k, v in r["phases"].items())
             lines.append(f"{r['scene']:>15} {r['cache']:>5}: {r['process_wall']:.2f} s ({ph})")
+    if "scale" in result:
+        lines += ["", scale_table(result["scale"])]
     return "\n".join(lines)
 
 

@@ -40,8 +40,8 @@ from taichigran.io.runfolder import Staging, check_new_run_folder, json_safe, lo
 from taichigran.physics import lattice as theory
 from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.progress import Progress
+from taichigran.simulation import footprint, spectrum
 from taichigran.simulation import model as model_mod
-from taichigran.simulation import spectrum
 from taichigran.simulation.solver import Solver
 from taichigran.version import __version__
 from taichigran.viz.fit_plot import plot_fit
@@ -79,6 +79,9 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     out = check_new_run_folder(out)        # before any work: the results must be able to land
     if not (frames or scene.frames_asked):
         scene = dataclasses.replace(scene, output=dataclasses.replace(scene.output, frame_interval=0.0))
+    size = footprint.estimate(scene)       # before anything large is built: refused if it cannot fit
+    footprint.check(scene, size, out)
+    Progress(scene.name, progress).say(footprint.header(scene, size))
     staging = Staging(out)
     try:
         sim = simulate(scene, progress=progress, threads=threads, show=show, frames_to=staging.dir)

@@ -4,8 +4,9 @@
 omega_max^2 is the largest eigenvalue of A = M^-1/2 K M^-1/2: K the linearised stiffness
 (`Model.stiffness_matrix`), M the grain masses and, with tangential springs, their moments of inertia.
 
-- Models of up to EXACT_UP_TO grains: `Model.omega_max`, ARPACK on the sparse matrix, as ever (every
-  bundled scene, 64 realisations included, keeps its time step to the last bit).
+- Models of up to EXACT_PER_REALISATION grains a realisation and EXACT_UP_TO in all: `Model.omega_max`,
+  ARPACK on the sparse matrix, as ever (every bundled scene, the 64-realisation ones included, keeps its
+  time step to the last bit).
 - Larger ones: Lanczos on a Taichi pass that applies A grain by grain over the neighbour table, as the
   time step gathers its forces (no matrix: memory and time linear in grains, on any arch):
       q_1 random (seed 0), w = A q_k - beta_{k-1} q_{k-1}, alpha_k = q_k.w, w -= alpha_k q_k,
@@ -26,7 +27,8 @@ from scipy.linalg import eigh_tridiagonal
 
 from taichigran.backend import init_taichi
 
-EXACT_UP_TO = 400_000          # grains: ARPACK (Model.omega_max) up to here, Lanczos above
+EXACT_PER_REALISATION = 50_000  # grains: ARPACK (Model.omega_max) up to here a realisation ...
+EXACT_UP_TO = 400_000            # ... and here in all (the bundled scenes: 5 725 and 365 966 at most)
 TOLERANCE = 1e-3               # ARPACK's tol in Model.omega_max: residual / Ritz value
 MAX_ITERATIONS = 400
 CHECK_EVERY = 5                # iterations between looks at the tridiagonal
@@ -36,7 +38,7 @@ REAL = ti.f32                  # the vectors and the pass; the sums in f64
 
 def omega_max(model, arch: str = "cpu") -> float:
     """Highest angular frequency of the undamped model (rad/s)."""
-    if model.n <= EXACT_UP_TO:
+    if model.grains_per_realisation <= EXACT_PER_REALISATION and model.n <= EXACT_UP_TO:
         return model.omega_max()
     return math.sqrt(lanczos(Operator(model, arch)))
 
