@@ -11,7 +11,7 @@ from taichigran.pipeline import absorption, bench
 
 TINY = ["--frequencies", "400e3", "--angles", "0", "--waves", "P", "--faces", "x", "--boundary", "dashpot",
         "--no-receiver1", "--quiet"]
-NOTHING = ["--skip", "throughput", "accuracy", "scenes"]       # bench: run no part, write the JSON
+NOTHING = ["--skip", "throughput", "accuracy", "scenes", "scale"]   # bench: run no part, write the JSON
 
 
 def test_bench_writes_into_runs_bench_unless_told_media(tmp_path, monkeypatch, capsys):
