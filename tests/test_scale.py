@@ -41,8 +41,12 @@ def _model(n, **tables):
     return model_mod.build_model(scene, build_packing(scene.packing, D, progress=False))
 
 
-def test_the_lanczos_pass_applies_the_models_stiffness():
+@pytest.mark.parametrize("equal_masses", [True, False])
+def test_the_lanczos_pass_applies_the_models_stiffness(equal_masses):
     m = _model(600, packing={"vacancy_fraction": 0.15}, material={"shear_stiffness": 1e9})
+    if not equal_masses:                   # masses per grain, as a disordered packing has them
+        m.mass = m.mass * np.random.default_rng(2).uniform(0.5, 1.5, m.n)
+        m.inertia = 0.5 * m.mass * m.radius ** 2
     x = np.random.default_rng(1).standard_normal(3 * m.n)
     s = sp.diags(1 / np.sqrt(m.mass_vector()))
     want = s @ m.stiffness_matrix() @ s @ x
@@ -71,12 +75,13 @@ def test_small_models_keep_the_exact_method():
 
 
 def _scene_file(folder, frame_interval=None):
-    """A small scene file; [output] frame_interval only when given."""
+    """A small scene file; [output] frame_interval only when given. The plain scheme at dt_safety 0.1:
+    the step that the frame and byte counts below are written for."""
     output = "" if frame_interval is None else f"[output]\nframe_interval = {frame_interval}\n"
     path = folder / "small.toml"
     path.write_text('name = "small"\n[packing]\nwidth = 8e-3\nheight = 6e-3\n[boundary]\nkind = "rigid"\n'
                     "[source]\nposition = [4e-3, 3e-3]\n[[receivers]]\nposition = [6e-3, 3e-3]\n"
-                    f"[run]\nduration = 6e-6\n{output}")
+                    f"[run]\nduration = 6e-6\ndt_safety = 0.1\ntime_dispersion = \"none\"\n{output}")
     return path
 
 

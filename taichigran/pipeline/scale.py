@@ -44,7 +44,7 @@ def measure(grains: float, kind: str = "hexagonal", arch: str = "cpu", run: bool
     """In this process: packing, model and omega_max times (s), then (lattice) the whole run's peak."""
     scene = scene_of(grains, kind, arch)
     size = footprint.estimate(scene)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     packing = build_packing(scene.packing, D, progress=False, cache=False)
     t1 = time.perf_counter()
     if not run:
@@ -52,13 +52,14 @@ def measure(grains: float, kind: str = "hexagonal", arch: str = "cpu", run: bool
     model = model_mod.build_model(scene, packing)
     t2 = time.perf_counter()
     spectrum.omega_max(model, arch)
-    t3 = time.perf_counter()
+    t3, c3 = time.perf_counter(), time.process_time()
     n = model.n
     del packing, model                     # the run builds its own: its peak, not both
     with tempfile.TemporaryDirectory() as tmp:
         summary = run_scene(scene, Path(tmp) / "run", render=False, fit=False, progress=False)
     return {"kind": kind, "grains": n, "packing_s": t1 - t0, "model_s": t2 - t1, "omega_s": t3 - t2,
-            "setup_s": t3 - t0, "omega_method": "arpack" if n <= spectrum.EXACT_PER_REALISATION else "lanczos",
+            "setup_s": t3 - t0, "setup_cpu_s": c3 - c0,
+            "omega_method": "arpack" if n <= spectrum.EXACT_PER_REALISATION else "lanczos",
             "time_loop_s": summary["wall_time"]["time_loop"], "steps": summary["steps"],
             "peak_bytes": footprint.peak_memory(),
             "estimate_bytes": size.peak_memory}
@@ -82,7 +83,8 @@ def run_scale(lattice=LATTICE_GRAINS, random=RANDOM_GRAINS, arch: str = "cpu", p
 def scale_line(r: dict) -> str:
     if "setup_s" not in r:
         return f"{r['grains']:>9} {r['kind']:>9}: packing {r['packing_s']:.2f} s"
-    return (f"{r['grains']:>9} {r['kind']:>9}: set-up {r['setup_s']:.2f} s (packing {r['packing_s']:.2f}, "
+    return (f"{r['grains']:>9} {r['kind']:>9}: set-up {r['setup_s']:.2f} s, cpu {r['setup_cpu_s']:.2f} s "
+            f"(packing {r['packing_s']:.2f}, "
             f"model {r['model_s']:.2f}, omega_max {r['omega_s']:.2f} by {r['omega_method']}), "
             f"peak {r['peak_bytes'] / 1e6:.0f} MB, estimate {r['estimate_bytes'] / 1e6:.0f} MB "
             f"({r['estimate_bytes'] / r['peak_bytes']:.2f} x)")

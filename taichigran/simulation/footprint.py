@@ -5,13 +5,13 @@ Grains from the [packing] keys alone: the triangular lattice's rows and columns
 (`geometry.packing.lattice_rows`) less the vacancies, or (1 - porosity) W H / (pi R^2 (1 + s^2 / 3)) grains
 of a random packing (R = D/2, radii R (1 + s xi)); the graded layer's grains; times the realisations.
 Steps: duration / dt, dt = dt_safety x 2 / omega_max of the lattice (`physics.lattice`) of the smallest
-grain, or [run] time_step. Memory, bytes per grain (S contact slots, z contacts a grain, r = 4 or 8 bytes a
-real in the run's precision), as measured and modelled:
+grain, or [run] time_step. Memory, bytes per grain (S contact slots, z = contacts / grains, 3 for the
+lattice; r = 4 or 8 bytes a real in the run's precision), as measured and modelled:
     model     153 + 40 S                NumPy: mass, inertia, radius; neighbour, normal, overlap per slot;
                                         the boundary arrays; the packing and its contacts
-    set-up    + 60 z                    contact table while it is built (both sides of every contact)
-              + 770 z (z r_k)           omega_max by ARPACK (the sparse matrix, up to spectrum.EXACT_UP_TO;
-                                        r_k = 2.25 with tangential springs), else 160 (Lanczos fields)
+    set-up    the larger of 80 z        the contact table while it is built (both sides of every contact)
+              and 850 z r_k             omega_max by ARPACK (the sparse matrix, up to spectrum.EXACT_UP_TO;
+                                        r_k = 2.25 with tangential springs), else 120 (Lanczos fields)
     state     4 S + r (7 + ...)         the Taichi fields of the time step (kernels.ModelFields, state.State)
     traces    3 x 2 r x steps per receiver (the field, and its copies when written)
     frames    6 r + 16 per grain: the one frame in memory (frames stream to disk, io.frames)
@@ -35,7 +35,7 @@ from taichigran.physics import lattice as theory
 from taichigran.simulation.spectrum import EXACT_PER_REALISATION, EXACT_UP_TO
 
 BASE = 220e6                   # bytes: the interpreter with NumPy, SciPy and Taichi (measured: 199-218 MB)
-RANDOM_SLOTS, RANDOM_CONTACTS = 9, 4.5      # contact slots and contacts a grain of a random packing
+RANDOM_SLOTS, RANDOM_CONTACTS = 7, 2.2      # contact slots and contacts a grain of a random packing
 GB = 1e9
 
 
@@ -74,9 +74,9 @@ def estimate(scene) -> Footprint:
     receivers = sum(len(g.positions) for g in scene.receivers) * scene.run.realisations
     exact = n0 <= EXACT_PER_REALISATION and n <= EXACT_UP_TO
     rotation = scene.material.shear_stiffness > 0
-    spectrum = contacts * 770 * (2.25 if rotation else 1.0) if exact else 160.0
+    spectrum = contacts * 850 * (2.25 if rotation else 1.0) if exact else 120.0
     merge = (153 + 40 * slots) if scene.run.realisations > 1 else 0      # the realisations, then merged
-    memory = {"model": n * (153 + 40 * slots), "setup": n * (60 * contacts + spectrum + merge),
+    memory = {"model": n * (153 + 40 * slots), "setup": n * (max(80 * contacts, spectrum) + merge),
               "state": n * (4 * slots + r * (7 + (2 * slots if slots != 6 else 0) + (6 if rotation else 0)
                                              + (4 if scene.boundary.kind != "free" else 0))),
               "traces": 3 * 2 * r * steps * max(receivers, 1),
@@ -151,13 +151,9 @@ def check(scene, f: Footprint, out: Path | None = None) -> None:
 def peak_memory() -> float:
     """Bytes of resident memory at this process's peak: VmHWM (Linux; ru_maxrss would also count the
     parent's at the fork), else ru_maxrss."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return float(line.split()[1]) * 1024
-    except OSError:
-        pass
+    hwm = _proc_bytes("/proc/self/status", "VmHWM:")
+    if hwm is not None:
+        return hwm
     import resource
 
     return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
@@ -165,17 +161,25 @@ def peak_memory() -> float:
 
 def available_memory() -> float | None:
     """Bytes of memory free for a new run (Linux: MemAvailable), or None where unknown."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return float(line.split()[1]) * 1024
-    except OSError:
-        pass
+    free = _proc_bytes("/proc/meminfo", "MemAvailable:")
+    if free is not None:
+        return free
     try:
         return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
     except (ValueError, OSError, AttributeError):
         return None
+
+
+def _proc_bytes(path: str, key: str) -> float | None:
+    """The value (kB) of the line `key` of a /proc file, in bytes; None where there is none."""
+    try:
+        with open(path) as fh:
+            for line in fh:
+                if line.startswith(key):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 def _existing(path: Path) -> Path:

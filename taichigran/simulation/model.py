@@ -235,17 +235,12 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
     and whether the packing is a triangular lattice (with vacancies or not): then slot s holds the
     neighbour in direction s x 60 degrees, so the kernels know every normal at compile time."""
     n, (i, j) = packing.n, packing.contacts.T
-    both_i = np.concatenate([i, j])
-    both_j = np.concatenate([j, i])
+    both_i, both_j = np.concatenate([i, j]), np.concatenate([j, i])
     both_ov = np.concatenate([packing.overlap, packing.overlap])
     d = packing.xy[j] - packing.xy[i]
     length = np.linalg.norm(d, axis=1)
     d, length = np.concatenate([d, -d]), np.concatenate([length, length])   # x_i - x_j = -(x_j - x_i)
-    angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
-    nearest = np.rint(angle)
-    code = nearest.astype(np.int64) % 6
-    lattice = bool(len(code)) and bool(np.all(np.abs(angle - nearest) <= 1e-9)) \
-        and np.bincount(both_i * 6 + code, minlength=6 * n).max() == 1     # one neighbour a direction
+    code, lattice = _directions(d, both_i, n)
     if lattice:
         slots, slot = 6, code
     else:                                  # slots in the order of the contact list, per grain
@@ -256,14 +251,29 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])
         slot = np.arange(len(both_i)) - start[both_i]
     at = both_i * slots + slot             # flat index of (grain, slot)
+    del both_i, slot, code
     neighbour = np.full(n * slots, -1, np.int32)
-    normal = np.zeros((n * slots, 2))
-    overlap = np.zeros(n * slots)
     neighbour[at] = both_j
-    normal[at] = d / length[:, None]
+    d /= length[:, None]                   # the unit normals, in place
+    normal = np.zeros((n * slots, 2))
+    normal[at] = d
+    del d, length
+    overlap = np.zeros(n * slots)
     overlap[at] = both_ov + initial_overlap
     neighbour, normal, overlap = neighbour.reshape(n, slots), normal.reshape(n, slots, 2), overlap.reshape(n, slots)
     return neighbour, normal, overlap, lattice
+
+
+def _directions(d: np.ndarray, both_i: np.ndarray, n: int):
+    """The direction code round(angle / 60 deg) mod 6 of each rest vector d [2M, 2], and whether the
+    contacts are those of a triangular lattice: every angle a multiple of 60 degrees (to 1e-9) and one
+    neighbour per direction and grain."""
+    angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
+    nearest = np.rint(angle)
+    code = nearest.astype(np.int64) % 6
+    lattice = bool(len(code)) and bool(np.all(np.abs(angle - nearest) <= 1e-9)) \
+        and np.bincount(both_i * 6 + code, minlength=6 * n).max() == 1
+    return code, lattice
 
 
 def _boundary(scene, packing: Packing, mass: np.ndarray, lattice: bool, layer_ext):

@@ -134,20 +134,11 @@ LATTICE_NORMALS = tuple((math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)) f
 
 
 @ti.func
-def _ism(op: ti.template(), i: ti.i32):
-    """1 / sqrt(m_i), compiled in when the masses are equal."""
-    x = ti.cast(op.ism0, REAL)
+def _inv_sqrt(op: ti.template(), per_grain: ti.template(), equal: ti.template(), i: ti.i32):
+    """1 / sqrt(m_i) (or of I_i): the field `per_grain`, or the constant `equal` when they are all equal."""
+    x = ti.cast(equal, REAL)
     if ti.static(not op.uniform):
-        x = op.ism[i]
-    return x
-
-
-@ti.func
-def _isi(op: ti.template(), i: ti.i32):
-    """1 / sqrt(I_i), compiled in when the moments of inertia are equal."""
-    x = ti.cast(op.isi0, REAL)
-    if ti.static(not op.uniform):
-        x = op.isi[i]
+        x = per_grain[i]
     return x
 
 
@@ -155,7 +146,7 @@ def _isi(op: ti.template(), i: ti.i32):
 def _a_times_q(op: ti.template(), i: ti.i32):
     """(A q)_i: minus the spring forces on grain i at displacements u = q / sqrt(m), theta = q_r / sqrt(I),
     over sqrt(m_i) (and minus the torque over sqrt(I_i))."""
-    ui = op.q[i] * _ism(op, i)
+    ui = op.q[i] * _inv_sqrt(op, op.ism, op.ism0, i)
     k_n, k_s = ti.cast(op.k_n, REAL), ti.cast(op.k_s, REAL)
     f = ti.Vector([0.0, 0.0], dt=REAL)
     tau = ti.cast(0.0, REAL)
@@ -166,20 +157,22 @@ def _a_times_q(op: ti.template(), i: ti.i32):
             n0 = ti.Vector(LATTICE_NORMALS[s], dt=REAL)
         else:
             n0 = op.normal[i, s]
-        du = op.q[j] * _ism(op, j) - ui
+        du = op.q[j] * _inv_sqrt(op, op.ism, op.ism0, j) - ui
         f += k_n * n0.dot(du) * n0
         if ti.static(op.rotation):
             if j != i:                     # an empty slot has no tangential spring
                 t0 = ti.Vector([-n0[1], n0[0]], dt=REAL)
-                slip = t0.dot(du) - op.radius[i] * op.qr[i] * _isi(op, i) - op.radius[j] * op.qr[j] * _isi(op, j)
+                turn_i = op.radius[i] * op.qr[i] * _inv_sqrt(op, op.isi, op.isi0, i)    # R theta (m)
+                turn_j = op.radius[j] * op.qr[j] * _inv_sqrt(op, op.isi, op.isi0, j)
+                slip = t0.dot(du) - turn_i - turn_j
                 f += k_s * slip * t0
                 tau += op.radius[i] * k_s * slip
     if ti.static(op.walls):
         f -= op.wall_k[i] * ui
     aq_r = ti.cast(0.0, REAL)
     if ti.static(op.rotation):
-        aq_r = -tau * _isi(op, i)
-    return -f * _ism(op, i), aq_r
+        aq_r = -tau * _inv_sqrt(op, op.isi, op.isi0, i)
+    return -f * _inv_sqrt(op, op.ism, op.ism0, i), aq_r
 
 
 @ti.kernel
