@@ -99,7 +99,8 @@ def test_bloch_sides_give_what_a_wide_real_strip_gives():
 def test_numpy_stepping_is_the_solvers():
     """The NumPy reference stepper (used by the plane-wave measurement) against the Taichi solver,
     with a layer."""
-    sim = simulate(make_scene(boundary={"kind": "layer", "layer_grains": 3}, run={"duration": 10e-6}))
+    sim = simulate(make_scene(boundary={"kind": "layer", "layer_grains": 3},
+                              run={"duration": 10e-6, "time_dispersion": "none"}))
     m, res, src = sim.model, sim.result, sim.scene.source
     amp = np.asarray(src.direction) * src.amplitude
 

@@ -66,17 +66,20 @@ def test_rotation_only_with_shear_stiffness_and_its_budget_closes():
 
 
 def test_contact_law_opens_contacts_only_when_the_wave_beats_the_preload():
-    bonded = simulate(make_scene())
-    tight = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-6}))
+    run = {"time_dispersion": "none"}          # the contact law's default, for the bonded run too
+    bonded = simulate(make_scene(run=run))
+    tight = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-6}, run=run))
     assert tight.summary["contacts_opened"]["contact_steps"] == 0
     assert np.allclose(tight.result.traces, bonded.result.traces, rtol=0, atol=1e-12)
-    loose = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-12}))
+    loose = simulate(make_scene(material={"contact_law": "contact", "initial_overlap": 1e-12}, run=run))
     assert loose.summary["contacts_opened"]["contact_steps"] > 0
     assert not np.allclose(loose.result.traces, bonded.result.traces, rtol=0, atol=1e-9)
 
 
 def test_batched_realisations_match_separate_runs():
-    """Two vacancy realisations in one launch give the traces of two separate runs."""
+    """Two vacancy realisations in one launch give the traces of two separate runs: as stepped, to the
+    bit; corrected for time dispersion to 1e-9, since the inverse transform's taper starts at the
+    model's own omega_max, and the batched model's is the larger of the two."""
     batched = simulate(make_scene(packing={"vacancy_fraction": 0.1, "seed": 5},
                                   run={"time_step": 2.0e-7, "realisations": 2}))
     one = [simulate(make_scene(packing={"vacancy_fraction": 0.1, "seed": s}, run={"time_step": 2.0e-7}))
@@ -85,7 +88,8 @@ def test_batched_realisations_match_separate_runs():
     assert tr.shape[0] == 2
     assert not np.allclose(one[0].result.traces, one[1].result.traces)   # they do differ
     for r in range(2):
-        assert np.allclose(tr[r], one[r].result.traces[0], rtol=0, atol=1e-12 * np.abs(tr).max())
+        assert np.array_equal(batched.result.raw_traces[r], one[r].result.raw_traces[0])
+        assert np.allclose(tr[r], one[r].result.traces[0], rtol=0, atol=1e-9 * np.abs(tr).max())
     e = batched.result.energy
     assert e["source_work"][-1] == pytest.approx(sum(o.result.energy["source_work"][-1] for o in one))
 

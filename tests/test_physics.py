@@ -38,25 +38,26 @@ def test_long_wavelength_p_speed_is_eq10():
     assert abs(vp / phase - 1) < 0.005
 
 
-@pytest.mark.parametrize("dt_safety", [0.1, 0.5])
-def test_400khz_arrival_follows_dispersion_not_eq10(dt_safety):
+@pytest.mark.parametrize("dt_safety, mode", [(0.1, "none"), (0.5, "none"), (0.5, "correct")])
+def test_400khz_arrival_follows_dispersion_not_eq10(dt_safety, mode):
     """At 0.6 f_max the lattice's group velocity is 25 % below Eq. 10; the direct wave 30 grains
     from the source travels at the group velocity of the lattice as the scheme discretises it in
     time (docs/model.md, 'Dispersion of the time-discretised lattice'; theory.group_velocity with
-    dt), which at dt_safety 0.5 is 6 % above the continuous-time value. Nearer receivers read
-    lower: the 2D near field delays the envelope."""
+    dt), which at dt_safety 0.5 is 6 % above the continuous-time value; with the time-dispersion
+    correction, at the continuous-time value. Nearer receivers read lower: the 2D near field delays
+    the envelope."""
     sim = simulate(make_scene(packing={"width": 50e-3, "height": 30e-3}, boundary={"kind": "absorbing"},
                               source={"position": [15e-3, 15e-3]},
                               receivers=[{"position": [15e-3 + d, 15e-3]} for d in (7e-3, 14e-3, 21e-3)],
-                              run={"duration": 40e-6, "dt_safety": dt_safety}))
+                              run={"duration": 40e-6, "dt_safety": dt_safety, "time_dispersion": mode}))
     s = sim.summary
     far = s["measured"]["picks"][-1]["speed"]
     with_dt = s["theory"]["vp_group_source_frequency_with_dt"]
     continuous = s["theory"]["vp_group_source_frequency"]
-    assert abs(far / with_dt - 1) < 0.03
+    assert abs(far / (continuous if mode == "correct" else with_dt) - 1) < 0.03
     assert abs(far / s["theory"]["vp_eq10"] - 1) > 0.2
-    if dt_safety == 0.5:                  # the time-discretisation shift is real and measured
-        assert abs(far - with_dt) < abs(far - continuous)
+    if dt_safety == 0.5:                  # the time-discretisation shift is real and measured, and corrected
+        assert (abs(far - with_dt) < abs(far - continuous)) == (mode == "none")
     speeds = [p["speed"] for p in s["measured"]["picks"]]
     assert speeds == sorted(speeds)
 
@@ -90,9 +91,9 @@ def test_time_step_above_critical_blows_up_with_clear_error():
     simulate(make_scene(run={"dt_safety": 0.98}))                      # just below: stable
     with pytest.raises(SimulationError, match="unstable: lower \\[run\\] dt_safety"):
         simulate(make_scene(run={"dt_safety": 1.05}))
-    # too short to blow up visibly, and refused all the same
+    # too short to blow up visibly, and refused all the same (plain: no correction's tail lengthens it)
     with pytest.raises(SimulationError, match="above the critical time step"):
-        simulate(make_scene(run={"dt_safety": 1.05, "duration": 2e-6}))
+        simulate(make_scene(run={"dt_safety": 1.05, "duration": 2e-6, "time_dispersion": "none"}))
 
 
 def test_critical_step_of_lattice_matches_theory():

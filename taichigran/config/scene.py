@@ -29,6 +29,11 @@ WAVELETS = ("ricker",)
 PRECISIONS = ("f32", "f64")
 ARCHS = ("cpu", "gpu", "cuda", "vulkan")
 TIME_DISPERSION = ("correct", "none")
+# [run] defaults that depend on the scene (docs/time_dispersion.md, 'The default time step'): the exact
+# time-dispersion correction unless contacts may open, and then the largest dt_safety that keeps the
+# bundled scenes of each boundary kind within 0.5 % trace error (the plain scheme: 0.1, 4.9 %).
+TIME_DISPERSION_DEFAULT = {"bonded": "correct", "contact": "none"}
+DT_SAFETY_DEFAULT = {"none": 0.1, "rigid": 0.9, "free": 0.9, "layer": 0.9, "absorbing": 0.25}
 
 
 @dataclass(frozen=True)
@@ -92,13 +97,14 @@ class ReceiverGroup:
 @dataclass(frozen=True)
 class Run:
     duration: float = 100e-6           # s
-    dt_safety: float = 0.1             # of the critical step (docs/benchmarks.md, 'Accuracy against the time step')
+    dt_safety: float | None = None     # of the critical step; default DT_SAFETY_DEFAULT (by scene)
     precision: str = "f64"
     arch: str = "cpu"
     steps_per_launch: int = 8          # time steps fused into one kernel launch
     realisations: int = 1              # independent packings (seed, seed + 1, ...) run together
     time_step: float | None = None     # s; a fixed step instead of dt_safety x the critical step
-    time_dispersion: str = "none"      # correct: exact transforms around the run (docs/time_dispersion.md)
+    time_dispersion: str | None = None  # correct: exact transforms around the run (docs/time_dispersion.md),
+    #                                    none: the plain scheme; default TIME_DISPERSION_DEFAULT (by scene)
 
 
 @dataclass(frozen=True)
@@ -203,7 +209,7 @@ def parse(raw: dict, where: str = "<scene>") -> Scene:
     boundary = _boundary(raw, where, packing)
     source, boundary = _source(raw, where, packing, boundary, material)
     receivers = _receivers(raw.get("receivers", []), where, packing, source)
-    run = _run(raw, where)
+    run = _run(raw, where, material, boundary)
     t = _table(raw, where, "output", Output)
     output = Output(frame_interval=t.number("frame_interval", run.duration / 100, nonnegative=True),
                     energy_samples=t.integer("energy_samples", Output.energy_samples, minimum=2))
@@ -329,17 +335,19 @@ def _source(raw, where, packing: Packing, boundary: Boundary, material: Material
     return source, boundary
 
 
-def _run(raw, where) -> Run:
+def _run(raw, where, material: Material, boundary: Boundary) -> Run:
     t, d = _table(raw, where, "run", Run), Run()
+    mode = t.choice("time_dispersion", TIME_DISPERSION_DEFAULT[material.contact_law], TIME_DISPERSION)
     run = Run(
         duration=t.number("duration", d.duration, positive=True),
-        dt_safety=t.number("dt_safety", d.dt_safety, positive=True),
+        dt_safety=t.number("dt_safety", DT_SAFETY_DEFAULT["none" if mode == "none" else boundary.kind],
+                           positive=True),
         precision=t.choice("precision", d.precision, PRECISIONS),
         arch=t.choice("arch", d.arch, ARCHS),
         steps_per_launch=t.integer("steps_per_launch", d.steps_per_launch, minimum=1),
         realisations=t.integer("realisations", d.realisations, minimum=1),
         time_step=t.number("time_step", None, positive=True),
-        time_dispersion=t.choice("time_dispersion", d.time_dispersion, TIME_DISPERSION),
+        time_dispersion=mode,
     )
     if run.steps_per_launch > 64:
         t.fail("steps_per_launch", f"must be <= 64 (compile time grows with it), got {run.steps_per_launch}")

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from taichigran.config import scene as scene_mod
-from taichigran.config.scene import Run
+from taichigran.config.scene import DT_SAFETY_DEFAULT
 from taichigran.geometry.strip import TABLE1, grains
 from taichigran.physics import lattice
 from taichigran.pipeline.run_scene import build_model, simulate
@@ -47,9 +47,10 @@ def receiver1(kinds=("rigid", "absorbing", "eq11", "layer"), *, size: float = 40
     row2 = math.sqrt(3) * D
     grow = 1.05 * lattice.eq10_speeds(D, k, m)[0] * duration / 2 + D
     gx, gy = D * math.ceil(grow / D), row2 * math.ceil(grow / row2)
-    # one step for all runs (walls and layer shift omega_max a little): the scenes' default dt_safety
+    # one step for all runs (walls and layer shift omega_max a little): the plain scheme's dt_safety,
+    # below every kind's default with the time-dispersion correction
     opts = {"size": size, "distance": distance, "duration": duration, "progress": progress,
-            "dt": Run().dt_safety * lattice.critical_dt(k, m),
+            "dt": DT_SAFETY_DEFAULT["none"] * lattice.critical_dt(k, m),
             "layer": {"layer_grains": layer_grains, "layer_damping": layer_damping, "layer_power": layer_power}}
     ref, ref_summary = _receiver_trace("rigid", "matched", shift=(gx, gy), box=(size + 2 * gx, size + 2 * gy),
                                        **opts)

@@ -143,6 +143,9 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None, show:
                     correction=TimeDispersion.of(dt, 2 / dt_crit, scene.source)
                     if scene.run.time_dispersion == "correct" else None)
     result = propagate(solver, scene, model, dt, steps, progress=progress, show=show, frames_to=frames_to)
+    if solver.correction is not None and result.opened_contact_steps:
+        print('taichigran: warning: contacts opened in a run with [run] time_dispersion = "correct": its traces '
+              'are not exact (docs/time_dispersion.md); use "none" with the contact law', file=sys.stderr)
     refuse_unstable(scene, dt, dt_crit)
     summary = _summary(scene, packing, model, solver, result, dt, dt_crit, steps)
     summary["wall_time"] = {"model": t_model, **result.wall,
