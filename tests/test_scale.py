@@ -10,6 +10,7 @@ import zipfile
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from conftest import make_scene
 
 from taichigran.cli import main
@@ -56,12 +57,16 @@ def test_the_lanczos_pass_applies_the_models_stiffness(equal_masses):
 @pytest.mark.parametrize("tables", [{"boundary": {"kind": "free"}},
                                     {"packing": {"vacancy_fraction": 0.15}},
                                     {"material": {"shear_stiffness": 1e9}}])
-def test_lanczos_omega_max_matches_arpack(tables):
-    """Within 2e-5 of ARPACK (tol 1e-3), which is itself a few 1e-5 below the converged value."""
-    m = _model(5_000 if "material" in tables else 10_000, **tables)
-    exact = m.omega_max()
+def test_lanczos_omega_max_matches_the_converged_eigenvalue(tables):
+    """Within 2e-5 of the largest eigenvalue converged (ARPACK, tol 1e-9), from below, and 2e-4 of the
+    exact path's (ARPACK, tol 1e-3, itself up to 1.3e-4 below)."""
+    m = _model(5_000, **tables)
+    s = sp.diags(1 / np.sqrt(m.mass_vector()))
+    converged = math.sqrt(spla.eigsh((s @ m.stiffness_matrix() @ s).tocsr(), k=1, which="LA", tol=1e-9,
+                                     return_eigenvectors=False, v0=np.ones(len(m.mass_vector())))[0])
     fast = math.sqrt(spectrum.lanczos(spectrum.Operator(m)))
-    assert fast == pytest.approx(exact, rel=2e-5)
+    assert fast == pytest.approx(converged, rel=2e-5) and fast <= converged * (1 + 1e-7)
+    assert fast == pytest.approx(m.omega_max(), rel=2e-4)
     assert math.sqrt(spectrum.lanczos(spectrum.Operator(m))) == fast         # the same bits again
 
 

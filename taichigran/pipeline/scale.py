@@ -25,15 +25,17 @@ from taichigran.simulation import model as model_mod
 
 LATTICE_GRAINS = (1_000, 10_000, 100_000, 1_000_000)
 RANDOM_GRAINS = (1_000, 10_000)
+RANDOM = {"radius_spread": 0.2, "target_porosity": 0.15}       # porous.toml's packing
 D = scene_mod.Material().diameter
 
 
 def scene_of(grains: float, kind: str = "hexagonal", arch: str = "cpu"):
-    """A square free packing of about `grains` Table 1 grains, source at the centre, one receiver 2 mm
-    beside it, f32, 20 us, no frames."""
-    per = D * D * math.sqrt(3) / 2 if kind == "hexagonal" else math.pi * D * D / 4 / 0.85
+    """A square free packing of about `grains` Table 1 grains (random: porous.toml's), source at the
+    centre, one receiver 2 mm beside it, f32, 20 us, no frames."""
+    per = D * D * math.sqrt(3) / 2 if kind == "hexagonal" else math.pi * D * D / 4 * (1 + 0.2 ** 2 / 3) / 0.85
     side = math.sqrt(grains * per)
-    raw = {"name": f"scale_{kind}", "packing": {"kind": kind, "width": side, "height": side},
+    packing = {"kind": kind, "width": side, "height": side, **({} if kind == "hexagonal" else RANDOM)}
+    raw = {"name": f"scale_{kind}", "packing": packing,
            "boundary": {"kind": "free"}, "source": {"position": [side / 2, side / 2]},
            "receivers": [{"position": [side / 2 + 2e-3, side / 2]}],
            "run": {"duration": 20e-6, "precision": "f32", "arch": arch}, "output": {"frame_interval": 0.0}}

@@ -9,7 +9,7 @@ grain, or [run] time_step. Memory, bytes per grain (S contact slots, z = contact
 lattice; r = 4 or 8 bytes a real in the run's precision), as measured and modelled:
     model     153 + 40 S                NumPy: mass, inertia, radius; neighbour, normal, overlap per slot;
                                         the boundary arrays; the packing and its contacts
-    set-up    the larger of 80 z        the contact table while it is built (both sides of every contact)
+    set-up    the larger of 120 z       the contact table while it is built (both sides of every contact)
               and 850 z r_k             omega_max by ARPACK (the sparse matrix, up to spectrum.EXACT_UP_TO;
                                         r_k = 2.25 with tangential springs), else 120 (Lanczos fields)
     state     4 S + r (7 + ...)         the Taichi fields of the time step (kernels.ModelFields, state.State)
@@ -76,7 +76,7 @@ def estimate(scene) -> Footprint:
     rotation = scene.material.shear_stiffness > 0
     spectrum = contacts * 850 * (2.25 if rotation else 1.0) if exact else 120.0
     merge = (153 + 40 * slots) if scene.run.realisations > 1 else 0      # the realisations, then merged
-    memory = {"model": n * (153 + 40 * slots), "setup": n * (max(80 * contacts, spectrum) + merge),
+    memory = {"model": n * (153 + 40 * slots), "setup": n * (max(120 * contacts, spectrum) + merge),
               "state": n * (4 * slots + r * (7 + (2 * slots if slots != 6 else 0) + (6 if rotation else 0)
                                              + (4 if scene.boundary.kind != "free" else 0))),
               "traces": 3 * 2 * r * steps * max(receivers, 1),

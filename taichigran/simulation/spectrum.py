@@ -9,13 +9,14 @@ omega_max^2 is the largest eigenvalue of A = M^-1/2 K M^-1/2: K the linearised s
   time step to the last bit).
 - Larger ones: Lanczos on a Taichi pass that applies A grain by grain over the neighbour table, as the
   time step gathers its forces (no matrix: memory and time linear in grains, on any arch):
-      q_1 random (seed 0), w = A q_k - beta_{k-1} q_{k-1}, alpha_k = q_k.w, w -= alpha_k q_k,
+      q_1 (`start_vector`), w = A q_k - beta_{k-1} q_{k-1}, alpha_k = q_k.w, w -= alpha_k q_k,
       beta_k = |w|, q_{k+1} = w / beta_k;
   the largest eigenvalue theta of the tridiagonal (alpha, beta) is the estimate, stopped by ARPACK's
-  own rule: the residual of its Ritz pair, beta_k |y_k|, below TOLERANCE theta. The vectors are f32,
-  their sums f64, taken per block of grains in a fixed order: the same bits on any number of threads.
-  Against ARPACK on 1e4-1e5-grain lattices (vacancies, shear springs): within 1.1e-5 (docs/benchmarks.md,
-  'Scale'), ARPACK itself being 3e-5-7e-5 below the converged value at its tolerance.
+  rule, the residual of its Ritz pair, beta_k |y_k|, below TOLERANCE theta, with a tolerance of 3e-4
+  where Model.omega_max has ARPACK's 1e-3: on 4e3-2e4-grain lattices (vacancies, shear springs) 55-105
+  iterations, within 7e-6 of the converged eigenvalue, where ARPACK at 1e-3 is up to 1.3e-4 below it
+  (docs/benchmarks.md, 'Scale'). The vectors are f32, their sums f64, taken per block of grains in a
+  fixed order: the same bits on any number of threads. Like ARPACK, it approaches from below.
 """
 # no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
 
@@ -29,7 +30,7 @@ from taichigran.backend import init_taichi
 
 EXACT_PER_REALISATION = 50_000  # grains: ARPACK (Model.omega_max) up to here a realisation ...
 EXACT_UP_TO = 400_000            # ... and here in all (the bundled scenes: 5 725 and 365 966 at most)
-TOLERANCE = 1e-3               # ARPACK's tol in Model.omega_max: residual / Ritz value
+TOLERANCE = 3e-4               # residual / Ritz value (ARPACK's tol in Model.omega_max: 1e-3)
 MAX_ITERATIONS = 400
 CHECK_EVERY = 5                # iterations between looks at the tridiagonal
 BLOCKS = 1024                  # fixed partial sums: the same bits on any thread count
@@ -45,7 +46,7 @@ def omega_max(model, arch: str = "cpu") -> float:
 
 def lanczos(op, tol: float = TOLERANCE, max_iterations: int = MAX_ITERATIONS) -> float:
     """The largest eigenvalue of the symmetric operator `op` (1/s^2) by Lanczos from a seeded random start."""
-    op.start(np.random.default_rng(0))
+    op.start(op.first)
     alpha, beta, b, theta = [], [], 0.0, 0.0
     for k in range(1, max_iterations + 1):
         qw, ww, qq = op.apply_minus(b)     # w = A q - b q_prev: q.w, w.w, q.q
@@ -95,11 +96,11 @@ class Operator:
             self.isi = _field(1 / np.sqrt(model.inertia), REAL) if not self.uniform else None
             self.qr, self.qr_prev, self.wr = (ti.field(REAL, shape=n) for _ in range(3))
         self.partial = ti.Vector.field(3, ti.f64, shape=BLOCKS)
+        self.first = start_vector(model, self.lattice and self.uniform)
 
-    def start(self, rng):
-        """q = a random unit vector (ux, uy per grain, then the rotations)."""
-        x = rng.standard_normal(2 * self.n + (self.n if self.rotation else 0))
-        x /= np.linalg.norm(x)
+    def start(self, x: np.ndarray):
+        """q = x / |x| (ux, uy per grain, then the rotations)."""
+        x = x / np.linalg.norm(x)
         self.q.from_numpy(x[: 2 * self.n].reshape(-1, 2).astype(np.float32))
         if self.rotation:
             self.qr.from_numpy(x[2 * self.n:].astype(np.float32))
@@ -121,6 +122,29 @@ class Operator:
         _apply_minus(self, 0.0)
         w = self.w.to_numpy().reshape(-1)
         return np.concatenate([w, self.wr.to_numpy()]) if self.rotation else w
+
+
+def start_vector(model, lattice: bool) -> np.ndarray:
+    """Lanczos's first vector [dof], seed 0: random; for a triangular lattice of equal grains, the modes
+    at the top of its spectrum with random amplitudes, plus 1 % of the random vector (every mode in
+    it): the three M-point waves (u along q, |q| = 2 pi / (sqrt(3) D), q normal to a bond: omega^2 =
+    6 Kn / m, physics.lattice) and, with rotation, all grains spinning alike (24 Ks / m). From there
+    Lanczos stops up to 3 times sooner on a lattice without vacancies (docs/benchmarks.md, 'Scale')."""
+    rng = np.random.default_rng(0)
+    n, rotation = model.n, model.rotation
+    noise = rng.standard_normal(2 * n + (n if rotation else 0))
+    if not lattice:
+        return noise
+    xy = model.packing.xy / (2 * float(model.radius[0]))                    # in diameters
+    top = np.zeros_like(noise)
+    for angle in np.radians([30.0, 90.0, 150.0]):
+        e = np.array([math.cos(angle), math.sin(angle)])
+        wave = np.cos(xy @ (2 * math.pi / math.sqrt(3) * e))
+        top[0:2 * n:2] += wave * e[0] * rng.standard_normal()
+        top[1:2 * n:2] += wave * e[1] * rng.standard_normal()
+    if rotation:
+        top[2 * n:] = rng.standard_normal() * np.sqrt(2 * np.mean(top[:2 * n] ** 2))
+    return top / np.linalg.norm(top) + 0.01 * noise / np.linalg.norm(noise)
 
 
 def _field(array: np.ndarray, dtype, *, vector: bool = False):
