@@ -319,7 +319,8 @@ def absorption_verb(args) -> int:
 def add_bench(sub):
     p = sub.add_parser("bench", help="benchmarks: throughput, speed against accuracy, scene run times",
                        description=bench.__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="smaller sizes and fewer settings (about a minute)")
+    p.add_argument("--quick", action="store_true",
+                   help="smaller sizes and fewer settings (about 1.5 min on 2 cores)")
     p.add_argument("--arch", choices=scene_mod.ARCHS, default="cpu")
     p.add_argument("--out", type=Path, default=bench.OUT, help=f"output folder (default {bench.OUT}; "
                    "--out media refreshes the committed figures)")
