@@ -20,7 +20,7 @@ from taichigran.errors import SimulationError, UserError
 from taichigran.io.paths import check_run_folder
 from taichigran.io.runfolder import load_fit, record_pictures
 from taichigran.physics.absorber import DEFAULT_POWER
-from taichigran.pipeline import absorption, api, bench, hertz_speeds, inspect_packing, run_scene, sweep
+from taichigran.pipeline import absorption, api, bench, hertz_speeds, inspect_packing, summary, sweep
 from taichigran.viz import figures, fit_plot, movie, viewer
 
 FIELDS = ("vmag", "vx", "vy", "umag", "ux", "uy")
@@ -77,7 +77,7 @@ def scene_verb(args) -> int:
     run = api.run(args.scene, args.out, render=not args.no_render, fit=not args.no_fit,
                   progress=not args.quiet, show=args.show, frames=not args.no_render, resume=args.resume,
                   **overrides)
-    print(run_scene.format_summary(run.summary, run.folder))
+    print(summary.format_summary(run.summary, run.folder))
     if "fit" in run.summary["wall_time"]:
         print(fit_plot.format_table(load_fit(run.folder)))
     return 0

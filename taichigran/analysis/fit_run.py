@@ -35,6 +35,7 @@ import numpy as np
 
 from taichigran.analysis import ensemble, inversion, transport
 from taichigran.analysis import envelope as env
+from taichigran.analysis.sensitivity import add_sensitivity, fit_one
 from taichigran.config.fit import PULSE_PERIODS, FitConfig, choose_velocity, is_number, override, parse_fit_table
 from taichigran.errors import UserError
 from taichigran.io.atomic import save_json
@@ -76,7 +77,8 @@ class _Run:
     transport: transport.Transport | None = None    # [fit] model = "elastic": its table
 
     def spec(self, model):
-        """What `_fit_one` fits for `model`: "free" or "box" (Eq. 2), or the tabulated Transport."""
+        """What `fit_one` (analysis.sensitivity) fits for `model`: "free" or "box" (Eq. 2), or the
+        tabulated Transport."""
         return self.transport if self.transport is not None and model == self.transport.model else model
 
     @property
@@ -91,7 +93,7 @@ class _Run:
                 float(self.t[-1]))
 
     def geometry(self, idx):
-        """The geometry of the receivers `idx` for `_fit_one`."""
+        """The geometry of the receivers `idx` for `fit_one` (analysis.sensitivity)."""
         return {"distances": self.distance[idx], "receivers": self.receiver_xy[idx],
                 "source": self.source_xy, "box": self.box}
 
@@ -275,29 +277,10 @@ def _velocities(summary):
 # The fits: each group, its sensitivity, all groups jointly
 
 
-def _fit_one(t, energy, model, velocity, geometry, window, smoothing_s, fit_absorption):
-    """One inversion.fit of `model` ("free", "box" or a transport.Transport); returns (Fit or None, error
-    message or None)."""
-    kw = dict(velocity=velocity, window=window, smoothing=smoothing_s or None, fit_absorption=fit_absorption)
-    if isinstance(model, transport.Transport):
-        kw["green"], model = model.green, model.geometry
-    if model == "free":
-        kw["distance"] = [geometry["distances"]] if energy.ndim == 1 else geometry["distances"]
-    else:
-        kw.update(source=geometry["source"], box=geometry["box"],
-                  receiver=[geometry["receivers"]] if energy.ndim == 1 else geometry["receivers"])
-    if energy.ndim == 2:
-        kw["common_source"] = False
-    try:
-        return inversion.fit(t, energy, **kw), None
-    except ValueError as err:
-        return None, str(err)
-
-
 def _refit(run: _Run, energy, entry):
     """fit_l(idx): l (m, NaN: none) of the group's reported fit to the mean envelope of receivers idx."""
     def fit_l(idx):
-        f, _ = _fit_one(run.t, energy[idx].mean(axis=0), run.spec(run.primary), run.velocity, run.geometry(idx),
+        f, _ = fit_one(run.t, energy[idx].mean(axis=0), run.spec(run.primary), run.velocity, run.geometry(idx),
                         entry["window"], run.smoothing_s, run.cfg.fit_absorption)
         return f.mean_free_path if f is not None and f.ok else float("nan")
     return fit_l
@@ -321,7 +304,7 @@ def _fit_group(run: _Run, gid: int, e_g, idx):
     spread = float(np.ptp(d) / d.mean())
     if spread > 0.05:
         warn.append(f"receivers of this group span {100 * spread:.0f} % in distance; the model averages them")
-    fits = {m: _fit_one(run.t, e_g, run.spec(m), run.velocity, geo, win, run.smoothing_s, cfg.fit_absorption)
+    fits = {m: fit_one(run.t, e_g, run.spec(m), run.velocity, geo, win, run.smoothing_s, cfg.fit_absorption)
             for m in run.models}
     f_main, err_main = fits[run.primary]
     v_num = f_main.velocity if f_main is not None else (run.velocity if is_number(run.velocity) else None)
@@ -344,60 +327,9 @@ def _fit_group(run: _Run, gid: int, e_g, idx):
             entry["absorption"] = f_main.absorption
         entry["misfit"] = f_main.misfit
         if cfg.sensitivity:
-            warn += _add_sensitivity(entry, run, e_g, geo, win, f_main, float(d.max()))
+            warn += add_sensitivity(entry, run, e_g, geo, win, f_main, float(d.max()))
     entry["warnings"] = warn
     return entry, fits
-
-
-def _add_sensitivity(entry, run, e_g, geo, win, f_main, dmax):
-    """entry["sensitivity"] and its spread (max l / min l); returns the warning if l moves by 30 %."""
-    entry["sensitivity"] = _sensitivity(run, e_g, geo, win, f_main, dmax)
-    ls = [r["mean_free_path"] for tab in entry["sensitivity"].values() for r in tab
-          if r["mean_free_path"] is not None]
-    if len(ls) < 2 or not f_main.ok:
-        return []
-    ratio = max(ls) / min(ls)
-    entry["sensitivity_spread"] = ratio
-    if ratio <= 1.3:
-        return []
-    return [f"the mean free path changes by a factor {ratio:.2g} across the "
-            "sensitivity table (window end, velocity, smoothing): quote it with care"]
-
-
-def _row(f, err, **labels):
-    if f is None:
-        return {**labels, "mean_free_path": None, "interval": [None, None], "at_bound": None, "error": err}
-    return {**labels, "mean_free_path": f.mean_free_path if f.ok else None,
-            "interval": list(f.interval) if f.ok else [None, None], "at_bound": f.at_bound,
-            "misfit": f.misfit, "flags": list(f.flags)}
-
-
-def _sensitivity(run, e_g, geo, win, f_main, dmax):
-    """l against the window end, the velocity choice and the smoothing (primary model)."""
-    cfg, model, fa, v_num = run.cfg, run.spec(run.primary), run.cfg.fit_absorption, f_main.velocity
-    smooth_s = run.smoothing_s
-    t0, t1 = win
-    tab_w = []
-    for frac in (0.4, 0.6, 0.8, 1.0):
-        end = t0 + frac * (t1 - t0)
-        f = f_main if frac == 1.0 else _fit_one(run.t, e_g, model, v_num, geo, (t0, end), smooth_s, fa)[0]
-        tab_w.append(_row(f, None, window_end=end, fraction=frac))
-    tab_v = []
-    for name, v in sorted(run.available.items(), key=lambda kv: kv[1]):
-        w = cfg.window or run.default_window(dmax, v, smooth_s)
-        f, err = (f_main, None) if (name == run.velocity_label) else _fit_one(run.t, e_g, model, v, geo, w,
-                                                                               smooth_s, fa)
-        tab_v.append(_row(f, err, velocity_source=name, velocity=v))
-    if run.velocity_label in ("fit", "user"):
-        tab_v.append(_row(f_main, None, velocity_source=run.velocity_label, velocity=v_num))
-    tab_s = []
-    for factor in (0.5, 1.0, 2.0):
-        periods = cfg.smoothing * factor if cfg.smoothing > 0 else (0.0 if factor == 1.0 else factor)
-        s = periods / run.frequency
-        w = cfg.window or run.default_window(dmax, v_num, s)
-        f, err = (f_main, None) if factor == 1.0 else _fit_one(run.t, e_g, model, v_num, geo, w, s, fa)
-        tab_s.append(_row(f, err, smoothing_periods=periods))
-    return {"window_end": tab_w, "velocity": tab_v, "smoothing": tab_s}
 
 
 def _joint_fit(run, ids, group_energy, members):
@@ -405,7 +337,7 @@ def _joint_fit(run, ids, group_energy, members):
     win = run.cfg.window or run.default_window(float(run.distance.max()), run.velocity, run.smoothing_s)
     geo = {"distances": [run.distance[i] for i in members], "receivers": [run.receiver_xy[i] for i in members],
            "source": run.source_xy, "box": run.box}
-    f, err = _fit_one(run.t, group_energy, run.spec(run.primary), run.velocity, geo, win, run.smoothing_s,
+    f, err = fit_one(run.t, group_energy, run.spec(run.primary), run.velocity, geo, win, run.smoothing_s,
                       run.cfg.fit_absorption)
     joint = _entry(f, err, run.velocity_label)
     joint["groups"] = [int(g) for g in ids]
