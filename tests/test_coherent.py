@@ -44,13 +44,14 @@ def wave(r, f_max, l_ext):
     return np.fft.irfft(spec, nfft)[:NT] / math.sqrt(r) * math.exp(-r / (2 * l_ext)) * 1e6
 
 
-def ensemble(n, noise, seed=0, jitter=0.3e-3, damped=True, waves=("P", "S")):
-    """Traces [n * m, nt, 2] and their run-folder columns for n realisations of len(RINGS) x 4 stations."""
+def ensemble(n, noise, seed=0, jitter=0.3e-3, damped=True, waves=("P", "S"), azimuths=AZIMUTHS):
+    """Traces [n * m, nt, 2] and their run-folder columns for n realisations of len(RINGS) x
+    len(azimuths) stations."""
     rng = np.random.default_rng(seed)
     xy, dist, real, vel = [], [], [], []
     for k in range(n):
         for r in RINGS:
-            for th in AZIMUTHS:
+            for th in azimuths:
                 u = np.array([math.cos(th), math.sin(th)])
                 rk = round(r + jitter * int(rng.integers(-1, 2)), 12)
                 v = np.zeros((NT, 2))
@@ -155,6 +156,26 @@ def test_wave_below_the_noise_is_reported_not_measured():
     assert math.isnan(c.extinction_length) and math.isnan(c.phase_velocity)
     assert any("below" in n for n in c.notes)
     assert not any(s[3] for s in c.stations)
+
+
+def test_rings_projected_on_the_radiation_pattern_beat_the_noise():
+    """Rings of 16 receivers, noise independent at each: one station per ring, whose amplitude-to-noise
+    ratio is sqrt(8) that of the receiver on the force axis (the least-squares amplitude of A cos theta
+    has noise sigma^2 / sum cos^2); the phase velocity comes back within its interval and 5 %."""
+    v_ph, v_gr = chain(F0, WAVES["P"][0])
+    single = measure(*ensemble(12, 1.0, seed=0, waves=("P",)))["P"]
+    assert not single.projected                   # four receivers a ring: the cone's stations
+    ring = measure(*ensemble(12, 1.0, seed=0, waves=("P",), azimuths=np.radians(np.arange(16) * 22.5)))["P"]
+    assert ring.projected and len(ring.stations) == len(RINGS)
+    on_axis = [s for s in single.stations if abs(s[1]) < 1]
+    gain = np.median([p[2] / s[2] for p, s in zip(sorted(ring.stations), sorted(on_axis))])
+    assert 2.0 < gain < 4.0, gain
+    assert ring.phase_velocity_interval[0] <= v_ph <= ring.phase_velocity_interval[1]
+    assert ring.phase_velocity == pytest.approx(v_ph, rel=0.05)
+    # a perfect lattice keeps its stations: its field is not one A(r) cos theta at 400 kHz
+    lattice = measure(*ensemble(1, 0.0, jitter=0.0, waves=("P",), azimuths=np.radians(np.arange(16) * 22.5)),
+                      deterministic=True)["P"]
+    assert not lattice.projected
 
 
 def test_one_realisation_of_a_disordered_packing_says_so():

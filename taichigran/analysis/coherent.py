@@ -11,7 +11,9 @@ is the extinction length, scattering and absorption together: the coherent term 
 exp(-r / l), so without absorption l_ext is the RTE's mean free path l, measured with no RTE.
 
 Method, per wave (P: the radial velocity on rays within 22.5 degrees of the force, S: the
-transverse velocity on rays within 22.5 degrees of its normal; steps 1-2 are in
+transverse velocity on rays within 22.5 degrees of its normal; or, where the receivers make rings of
+8 or more around the source and the packing is disordered, one station per ring, its receivers
+projected on the radiation pattern, which averages over the ring too; steps 1-2 are in
 `taichigran.analysis.stations`). Arrays: t [nt] (s), traces [n_realisations, nt] of one station (one
 receiver of a ring, the same place in every realisation).
 
@@ -69,6 +71,7 @@ class CoherentWave:
     n_realisations: int
     stations: tuple = ()        # (distance m, azimuth deg, snr at f0, used) per station on the rays
     notes: tuple = ()
+    projected: bool = False     # stations are rings projected on the radiation pattern (stations.py)
 
     def to_dict(self) -> dict:
         def num(x):
@@ -83,7 +86,7 @@ class CoherentWave:
                 "finite": bool(self.finite), "n_realisations": int(self.n_realisations),
                 "stations": [{"distance": num(d), "azimuth_deg": num(a), "snr": num(s), "used": bool(u)}
                              for d, a, s, u in self.stations],
-                "notes": list(self.notes)}
+                "notes": list(self.notes), "rings_projected": bool(self.projected)}
 
 
 NAN2 = (math.nan, math.nan)
@@ -216,9 +219,10 @@ def _extinction(alpha, spread, span, deterministic, confidence=0.95):
 
 
 def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay, speeds, t_end,
-                  deterministic=False, snr_min=2.5, confidence=0.95, v_guess=None) -> CoherentWave:
+                  deterministic=False, snr_min=2.5, confidence=0.95, v_guess=None, radius=None) -> CoherentWave:
     """One wave of the coherent field; arguments as `measure` (table from `station_table`, unit the
-    [m + 1, 2] station directions then the force direction, t_end [m] the last usable time, s)."""
+    [m + 1, 2] station directions then the force direction, t_end [m] the last usable time, s;
+    radius [m] the asked distances, m: rings of them are projected, `stations.rings`)."""
     f0 = float(frequency)
     n = table.shape[0]
     empty = dict(wave=wave, frequency=f0, phase_velocity=math.nan, phase_velocity_interval=NAN2,
@@ -227,7 +231,8 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
     if n < 2 and not deterministic:
         return CoherentWave(**empty, notes=("one realisation of a disordered packing: the coherent "
                                             "field needs an ensemble",))
-    st = collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end)
+    st = collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end,
+                 radius=None if deterministic else radius)
     if st is None:
         return CoherentWave(**empty, notes=(f"no {wave} station shows a coherent arrival (an envelope peak "
                                             "where the direct wave can arrive): the coherent wave is below "
@@ -260,7 +265,7 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
     return CoherentWave(**{**empty, "phase_velocity": v_ph, "phase_velocity_interval": v_ph_int,
                            "group_velocity": v_gr, "group_velocity_interval": v_gr_int,
                            "extinction_length": l_ext, "extinction_interval": l_int, "finite": finite},
-                        stations=stations, notes=tuple(notes))
+                        stations=stations, notes=tuple(notes), projected=st.projected)
 
 
 def measure(t, velocity, *, realisation, receiver_xy, receiver_distance, source_xy, direction, frequency,
@@ -288,7 +293,8 @@ def measure(t, velocity, *, realisation, receiver_xy, receiver_distance, source_
         t_end = np.array([delay + first_reflection_distance(source_xy, p, box) / v_fast - 1.2 / frequency
                           for p in xy])
     distance = np.asarray(receiver_distance, float)
+    radius = np.linalg.norm(rel, axis=1)
     return {w: coherent_wave(t, velocity, table, np.vstack([unit, force]), distance, wave=w, frequency=frequency,
                              delay=delay, speeds=speeds[w], t_end=t_end, deterministic=deterministic,
-                             snr_min=snr_min, confidence=confidence)
+                             snr_min=snr_min, confidence=confidence, radius=radius)
             for w in ("P", "S") if w in speeds}

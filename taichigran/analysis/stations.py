@@ -1,6 +1,17 @@
 """Receiver stations of an ensemble (issue 16): one receiver of a ring, the same place in every
 realisation, with its traces windowed around the coherent arrival, transformed, and averaged.
 
+A ring of PROJECT_MIN or more receivers around the source (no gap wider than MAX_GAP) can instead be
+one station, its receivers projected on the point force's radiation pattern: P's radial velocity
+is A(r, t) cos(theta) and S's transverse velocity -B(r, t) sin(theta) (theta from the force), so
+the least-squares amplitude sum_j p_j x_j / sum_j p_j^2 (p_j the pattern at receiver j) is the
+ring's estimate of A (or B). In a statistically isotropic packing the coherent field is the same
+at every azimuth and the incoherent field decorrelates over about a wavelength, so the projection
+averages over the ring as the ensemble averages over realisations: with 32 receivers at 2-5 mm
+and 400 kHz about 3 times the amplitude-to-noise ratio of the best single receiver. Not for a
+perfect lattice (anisotropic at 400 kHz: its coherent field is not one A(r, t) cos(theta)). Each
+realisation's station distance is the pattern-weighted mean of its receivers' distances.
+
 Used by `taichigran.analysis.coherent`; the steps are its steps 1 and 2. Arrays: t [nt] (s), traces
 [n_realisations, nt] per station (m/s), spectra [stations, n_realisations, nf] (m), f (Hz).
 """
@@ -20,6 +31,9 @@ F_LOW, F_HIGH = 0.7, 1.25    # spectral band, in source frequencies (below 0.7 f
 PREFILTER = 0.35             # Gaussian band-pass (sd in source frequencies) before the window
 HALF_WINDOW = 2.0            # source periods either side of the coherent arrival
 SPREAD = (0.05, 0.25)        # and this fraction of the travel time before and after (dispersion)
+PROJECT_MIN = 8              # receivers of a ring for the projection on the radiation pattern
+MAX_GAP = math.radians(60)   # the largest azimuth gap between them
+RING_TOLERANCE = 0.05        # asked distances within 5 % make one ring
 
 
 def station_table(realisation):
@@ -65,6 +79,7 @@ class Stations:
     banded: np.ndarray = None       # [s, n_real, nt] traces band-passed for the envelope peak
     ring: np.ndarray = None         # [s] ring index (stations of one distance)
     search: np.ndarray = None       # [s, 2] sample range searched for the arrival
+    projected: bool = False         # stations are rings projected on the radiation pattern
 
 
 def _search(t, rbar, delay, speeds, t_end, lead):
@@ -101,36 +116,69 @@ def arrivals(t, banded_mean, ring, search):
     return out
 
 
-def collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end):
-    """Stations of `wave` on the rays of its cone (unit: [m, 2] source-to-station directions, the
-    force direction last), windowed +- HALF_WINDOW periods around the coherent arrival (ending before
-    t_end [m]) and transformed. None if there are none."""
+def collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end, radius=None):
+    """Stations of `wave` (unit: [m, 2] source-to-station directions, the force direction last):
+    the rings that `radius` [m] (the asked distances, m) makes projected on the radiation pattern,
+    else the receivers on the rays of its cone; windowed +- HALF_WINDOW periods around the coherent
+    arrival (ending before t_end [m]) and transformed. None if there are none."""
     force, unit = unit[-1], unit[:-1]
-    cos = np.abs(unit @ force)
-    on = np.flatnonzero(cos >= math.cos(CONE) if wave == "P" else cos <= math.sin(CONE))
-    if not on.size:
-        return None
     comp = unit if wave == "P" else np.column_stack([-unit[:, 1], unit[:, 0]])
-    x = np.stack([velocity[table[:, j]] @ comp[j] for j in on])               # [s, n_real, nt]
+    groups = rings(unit, radius) if radius is not None else []
+    if groups:
+        x, r, az, t_end = _projected(velocity, table, unit, comp, force, distance, wave, groups, t_end)
+    else:
+        cos = np.abs(unit @ force)
+        on = np.flatnonzero(cos >= math.cos(CONE) if wave == "P" else cos <= math.sin(CONE))
+        if not on.size:
+            return None
+        x = np.stack([velocity[table[:, j]] @ comp[j] for j in on])           # [s, n_real, nt]
+        r, az, t_end = distance[table[:, on]].T, np.arctan2(unit[on, 1], unit[on, 0]), t_end[on]
     x = band_pass(t, x[..., None], f0, PREFILTER)[..., 0]
-    rbar = distance[table[:, on]].mean(axis=0)
+    rbar = r.mean(axis=1)
     banded = band_pass(t, x[..., None], f0)[..., 0]
-    ring, search = _search(t, rbar, delay, speeds, t_end[on], 0.5 / f0)
+    ring, search = _search(t, rbar, delay, speeds, t_end, 0.5 / f0)
     t_arr = arrivals(t, banded.mean(axis=1), ring, search)
     half = HALF_WINDOW / f0
     travel = np.maximum(t_arr - delay, 0.0)
     ta = np.maximum(t_arr - half - SPREAD[0] * travel, t[0])
-    tb = np.minimum(t_arr + half + SPREAD[1] * travel, t_end[on])
+    tb = np.minimum(t_arr + half + SPREAD[1] * travel, t_end)
     ok = np.isfinite(t_arr) & (tb <= t[-1]) & (tb - ta >= half)
     if not ok.any():
         return None
     freqs = _grid(f0, float(np.max(tb[ok] - ta[ok])))
     spectra = np.stack([_spectra(t, x[i], (ta[i], tb[i]), freqs, 0.5 / f0) for i in np.flatnonzero(ok)])
-    rows = on[ok]
-    az = np.arctan2(unit[rows, 1], unit[rows, 0])
-    r = distance[table[:, rows]].T
-    return Stations(freqs, int(np.argmin(np.abs(freqs - f0))), spectra, r, r.mean(axis=1), rays(az), az,
-                     t, banded[ok], ring[ok], search[ok])
+    return Stations(freqs, int(np.argmin(np.abs(freqs - f0))), spectra, r[ok], rbar[ok], rays(az[ok]), az[ok],
+                    t, banded[ok], ring[ok], search[ok], projected=bool(groups))
+
+
+def rings(unit, radius):
+    """The receivers [k] of each ring around the source that the projection can use: asked distances
+    within RING_TOLERANCE, PROJECT_MIN or more receivers, no azimuth gap wider than MAX_GAP."""
+    radius = np.asarray(radius, float)
+    order = np.argsort(radius)
+    cuts = np.flatnonzero(np.diff(radius[order]) > RING_TOLERANCE * radius[order][1:]) + 1
+    out = []
+    for idx in np.split(order, cuts):
+        az = np.sort(np.arctan2(unit[idx, 1], unit[idx, 0]))
+        gap = np.max(np.diff(np.append(az, az[0] + 2 * math.pi))) if len(idx) else math.inf
+        if len(idx) >= PROJECT_MIN and gap <= MAX_GAP:
+            out.append(idx)
+    return out
+
+
+def _projected(velocity, table, unit, comp, force, distance, wave, groups, t_end):
+    """Per ring: the pattern-weighted amplitude [n_real, nt], each realisation's weighted distance,
+    the force's azimuth and the ring's last usable time."""
+    x, r = [], []
+    for idx in groups:
+        cos = unit[idx] @ force
+        minus_sin = unit[idx, 0] * force[1] - unit[idx, 1] * force[0]   # theta from the force to the receiver
+        p = cos if wave == "P" else minus_sin                            # S: -B sin(theta) along e_theta
+        w = p / np.sum(p * p)
+        x.append(sum(w[k] * (velocity[table[:, j]] @ comp[j]) for k, j in enumerate(idx)))
+        r.append(distance[table[:, idx]] @ (p * p) / np.sum(p * p))
+    az = np.full(len(groups), math.atan2(force[1], force[0]))
+    return np.stack(x), np.stack(r), az, np.array([t_end[idx].min() for idx in groups])
 
 
 def average(st, keep, v_align):
