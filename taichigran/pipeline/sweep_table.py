@@ -1,6 +1,6 @@
 """The table of a sweep (``OUT/table.csv`` and ``OUT/table.json``): one row per point and receiver
 group, plus the joint fit of all groups; porosity and coordination averaged over the realisations
-(``packing.json``); l with its interval, the transport velocity v the fit used and v l, which a
+(``packing.json``); l with its interval, the transport velocity v the fit used (and where it came from) and v l, which a
 diffusive envelope constrains better than l alone; and what the sweep did with the point.
 """
 from __future__ import annotations
@@ -11,9 +11,9 @@ import json
 from pathlib import Path
 
 TABLE_UNITS = ("SI: m, Hz, m/s; mean_free_path l, l_low, l_high (interval) in m; velocity: the fit's "
-               "transport velocity; v_times_l (m^2/s): what a diffusive envelope constrains best; action: "
-               "what this sweep did with the point (ran, rerun: its scene or code changed since it ran, "
-               "fitted, kept, failed)")
+               "transport velocity, velocity_source where it came from; v_times_l (m^2/s): what a "
+               "diffusive envelope constrains best; action: what this sweep did with the point (ran, "
+               "rerun: its scene or code changed since it ran, fitted, kept, failed)")
 
 
 def collect(grid_keys, tasks: list, finished, actions: dict | None = None) -> dict:
@@ -55,7 +55,8 @@ def _fit_entries(fit: dict | None) -> list[dict]:
         interval = g.get("interval") or [None, None]
         entries.append({"group": g.get("name"), "distance": g.get("distance"),
                         "mean_free_path": g.get("mean_free_path"), "l_low": interval[0], "l_high": interval[1],
-                        "velocity": g.get("velocity"), "misfit": g.get("misfit"),
+                        "velocity": g.get("velocity"), "velocity_source": g.get("velocity_source"),
+                        "misfit": g.get("misfit"),
                         "flags": " ".join((g.get("result") or {}).get("flags", [])),
                         "warnings": len(g.get("warnings", []))})
     j = (fit or {}).get("joint")
@@ -65,10 +66,12 @@ def _fit_entries(fit: dict | None) -> list[dict]:
         entries.append({"group": "joint", "distance": None,
                         "mean_free_path": j.get("mean_free_path") if ok else None,
                         "l_low": interval[0] if ok else None, "l_high": interval[1] if ok else None,
-                        "velocity": j.get("velocity"), "misfit": j.get("misfit"),
+                        "velocity": j.get("velocity"), "velocity_source": j.get("velocity_source"),
+                        "misfit": j.get("misfit"),
                         "flags": " ".join(j.get("flags", [])), "warnings": len(j.get("warnings", []))})
     return entries or [{"group": None, "distance": None, "mean_free_path": None, "l_low": None,
-                        "l_high": None, "velocity": None, "misfit": None, "flags": None, "warnings": None}]
+                        "l_high": None, "velocity": None, "velocity_source": None, "misfit": None, "flags": None,
+                        "warnings": None}]
 
 
 def _csv_text(rows: list, columns: list) -> str:
