@@ -159,23 +159,23 @@ def test_wave_below_the_noise_is_reported_not_measured():
 
 
 def test_rings_projected_on_the_radiation_pattern_beat_the_noise():
-    """Rings of 16 receivers, noise independent at each: one station per ring, whose amplitude-to-noise
-    ratio is sqrt(8) that of the receiver on the force axis (the least-squares amplitude of A cos theta
-    has noise sigma^2 / sum cos^2); the phase velocity comes back within its interval and 5 %."""
+    """Rings of 16 receivers in a random (isotropic) packing, noise independent at each: one station
+    per ring, whose amplitude-to-noise ratio is sqrt(8) that of the receiver on the force axis (the
+    least-squares amplitude of A cos theta has noise sigma^2 / sum cos^2); the phase velocity comes
+    back within its interval and 5 %."""
     v_ph, v_gr = chain(F0, WAVES["P"][0])
-    single = measure(*ensemble(12, 1.0, seed=0, waves=("P",)))["P"]
+    single = measure(*ensemble(12, 1.0, seed=0, waves=("P",)), isotropic=True)["P"]
     assert not single.projected                   # four receivers a ring: the cone's stations
-    ring = measure(*ensemble(12, 1.0, seed=0, waves=("P",), azimuths=np.radians(np.arange(16) * 22.5)))["P"]
+    rings = ensemble(12, 1.0, seed=0, waves=("P",), azimuths=np.radians(np.arange(16) * 22.5))
+    ring = measure(*rings, isotropic=True)["P"]
     assert ring.projected and len(ring.stations) == len(RINGS)
     on_axis = [s for s in single.stations if abs(s[1]) < 1]
     gain = np.median([p[2] / s[2] for p, s in zip(sorted(ring.stations), sorted(on_axis))])
     assert 2.0 < gain < 4.0, gain
     assert ring.phase_velocity_interval[0] <= v_ph <= ring.phase_velocity_interval[1]
     assert ring.phase_velocity == pytest.approx(v_ph, rel=0.05)
-    # a perfect lattice keeps its stations: its field is not one A(r) cos theta at 400 kHz
-    lattice = measure(*ensemble(1, 0.0, jitter=0.0, waves=("P",), azimuths=np.radians(np.arange(16) * 22.5)),
-                      deterministic=True)["P"]
-    assert not lattice.projected
+    # a lattice keeps its stations: its field is not one A(r) cos theta at 300-400 kHz
+    assert not measure(*rings)["P"].projected
 
 
 def test_one_realisation_of_a_disordered_packing_says_so():

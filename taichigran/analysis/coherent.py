@@ -12,7 +12,8 @@ exp(-r / l), so without absorption l_ext is the RTE's mean free path l, measured
 
 Method, per wave (P: the radial velocity on rays within 22.5 degrees of the force, S: the
 transverse velocity on rays within 22.5 degrees of its normal; or, where the receivers make rings of
-8 or more around the source and the packing is disordered, one station per ring, its receivers
+8 or more around the source and the packing is random (statistically isotropic: a lattice with
+vacancies is not, at 300-400 kHz), one station per ring, its receivers
 projected on the radiation pattern, which averages over the ring too; steps 1-2 are in
 `taichigran.analysis.stations`). Arrays: t [nt] (s), traces [n_realisations, nt] of one station (one
 receiver of a ring, the same place in every realisation).
@@ -232,7 +233,7 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
         return CoherentWave(**empty, notes=("one realisation of a disordered packing: the coherent "
                                             "field needs an ensemble",))
     st = collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end,
-                 radius=None if deterministic else radius)
+                 radius=radius)
     if st is None:
         return CoherentWave(**empty, notes=(f"no {wave} station shows a coherent arrival (an envelope peak "
                                             "where the direct wave can arrive): the coherent wave is below "
@@ -269,7 +270,7 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
 
 
 def measure(t, velocity, *, realisation, receiver_xy, receiver_distance, source_xy, direction, frequency,
-            delay, speeds, box=None, deterministic=False, snr_min=2.5, confidence=0.95) -> dict:
+            delay, speeds, box=None, deterministic=False, isotropic=False, snr_min=2.5, confidence=0.95) -> dict:
     """P and S of the coherent field from traces [n_traces, nt, 2] (m/s) at times t [nt] (s).
 
     realisation [n_traces]: which realisation each trace is (the same receivers in each);
@@ -278,7 +279,9 @@ def measure(t, velocity, *, realisation, receiver_xy, receiver_distance, source_
     delay (s) of the Ricker source; speeds {"P": (v_low, v_high), "S": ...} (m/s) bracket each wave's
     group velocity over the band (the window); box (x0, y0, x1, y1) m for rigid walls, whose first
     echo (at the fastest speed) ends the window; deterministic: one realisation of a perfect lattice
-    is its own ensemble. Returns {"P": CoherentWave, "S": CoherentWave}.
+    is its own ensemble; isotropic: the packing is statistically isotropic (random, not a lattice),
+    so rings of receivers are projected on the radiation pattern (`stations.rings`). Returns
+    {"P": CoherentWave, "S": CoherentWave}.
     """
     t = np.asarray(t, float)
     velocity = np.asarray(velocity, float)
@@ -293,7 +296,7 @@ def measure(t, velocity, *, realisation, receiver_xy, receiver_distance, source_
         t_end = np.array([delay + first_reflection_distance(source_xy, p, box) / v_fast - 1.2 / frequency
                           for p in xy])
     distance = np.asarray(receiver_distance, float)
-    radius = np.linalg.norm(rel, axis=1)
+    radius = np.linalg.norm(rel, axis=1) if isotropic and not deterministic else None
     return {w: coherent_wave(t, velocity, table, np.vstack([unit, force]), distance, wave=w, frequency=frequency,
                              delay=delay, speeds=speeds[w], t_end=t_end, deterministic=deterministic,
                              snr_min=snr_min, confidence=confidence, radius=radius)

@@ -27,7 +27,7 @@ from taichigran.analysis.uncertainty import combine, coverage, jackknife, subset
 
 SPEED_BRACKET = (0.5, 1.05)     # each wave's window speeds, in units of its Eq. 10 speed
 METHOD = ("coherent field (the realisation average at each receiver), per wave on the rays within "
-          "22.5 degrees of the force (P, radial) or its normal (S, transverse), or, for a disordered "
+          "22.5 degrees of the force (P, radial) or its normal (S, transverse), or, for a random "
           "packing with rings of 8 or more receivers around the source, each ring projected on the "
           "point force's radiation pattern (P: cos, S: sin of the angle from the force): phase and group "
           "velocity at the source frequency from the phase of its spectrum against distance, l_ext "
@@ -57,7 +57,8 @@ def measure_run(traces: dict, scene: dict, theory: dict, box=None) -> dict:
                              receiver_xy=traces["receiver_xy"], receiver_distance=traces["receiver_distance"],
                              source_xy=traces["source_xy"], direction=src["direction"],
                              frequency=src["frequency"], delay=src["delay"], speeds=speeds,
-                             box=box if rigid else None, deterministic=deterministic)
+                             box=box if rigid else None, deterministic=deterministic,
+                             isotropic=(scene.get("packing") or {}).get("kind") == "random")
     out = {w: c.to_dict() for w, c in waves.items()}
     if deterministic and "S" in out and theory.get("vs_group_source_frequency") is None:
         out["S"] = {**out["S"], **{k: None for k in ("phase_velocity", "group_velocity", "extinction_length")},

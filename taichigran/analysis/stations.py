@@ -8,8 +8,9 @@ the least-squares amplitude sum_j p_j x_j / sum_j p_j^2 (p_j the pattern at rece
 ring's estimate of A (or B). In a statistically isotropic packing the coherent field is the same
 at every azimuth and the incoherent field decorrelates over about a wavelength, so the projection
 averages over the ring as the ensemble averages over realisations: with 32 receivers at 2-5 mm
-and 400 kHz about 3 times the amplitude-to-noise ratio of the best single receiver. Not for a
-perfect lattice (anisotropic at 400 kHz: its coherent field is not one A(r, t) cos(theta)). Each
+and 400 kHz about 3 times the amplitude-to-noise ratio of the best single receiver. Only for
+random packings: a lattice, with or without vacancies, is anisotropic at 300-400 kHz, its coherent
+field not one A(r, t) cos(theta), and the projection would read its dephasing as extinction. Each
 realisation's station distance is the pattern-weighted mean of its receivers' distances.
 
 Used by `taichigran.analysis.coherent`; the steps are its steps 1 and 2. Arrays: t [nt] (s), traces
