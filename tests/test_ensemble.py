@@ -42,6 +42,20 @@ def test_fit_velocity_says_why_there_is_none():
     assert "no coherent measurement" in ens.fit_velocity({"scene": VACANCIES})[2]
 
 
+def test_fit_velocity_takes_the_phase_where_the_group_is_loose():
+    """A group velocity picked at two distances (interval a factor 2.4 wide) gives way to the phase
+    velocity measured to +-5 %; a group velocity known to +-10 % is kept."""
+    def summary(group_interval):
+        return {"scene": VACANCIES, "coherent": {"P": {"group_velocity": 1227.0, "group_velocity_interval":
+                                                       group_interval, "phase_velocity": 1031.0,
+                                                       "phase_velocity_interval": [980.0, 1080.0]}}}
+    v, interval, label = ens.fit_velocity(summary([789.0, 1909.0]))
+    assert v == 1031.0 and interval == [980.0, 1080.0] and label.startswith("coherent phase")
+    assert "2.42" in label
+    assert ens.fit_velocity(summary([1110.0, 1350.0]))[:2] == (1227.0, [1110.0, 1350.0])
+    assert ens.fit_velocity(summary([None, None]))[0] == 1031.0     # an open interval: the phase
+
+
 def test_per_realisation_splits_a_group():
     parts = ens.per_realisation([0, 1, 4, 5], [0, 1, 1, 1, 0, 1])
     assert [p.tolist() for p in parts] == [[0, 4], [1, 5]]

@@ -5,7 +5,8 @@ disordered packing uses, and intervals of the fit that see the realisation-to-re
   field (`taichigran.analysis.coherent`) from a run's traces and scene, for summary.json.
 - `format_coherent`: its lines in the printed summary.
 - `fit_velocity`: the transport velocity for the fit of a packing other than the perfect lattice,
-  the coherent P wave's group velocity (m/s) where it was measured.
+  the coherent P wave's group velocity (m/s) where it was measured (its phase velocity where the
+  group velocity's interval is too wide).
 - `extinction`, `fit_extras`: the coherent l_ext as fit.json sets it beside the RTE's l.
 - `group_interval`: fit.json's realisation-aware interval of one receiver group.
 - `realisation_interval`: a fit's interval widened by the jackknife over realisations
@@ -93,17 +94,37 @@ def format_coherent(coherent_run: dict | None) -> list[str]:
     return lines
 
 
+GROUP_SPAN_MAX = 1.5    # a group velocity whose 95 % interval spans more than this factor gives way to the phase
+
+
 def fit_velocity(summary: dict):
-    """(v m/s, interval, label) for the fit: the coherent P group velocity of summary["coherent"] for
-    a packing other than the perfect lattice; (None, None, why not) where there is none."""
+    """(v m/s, interval, label) for the fit of a packing other than the perfect lattice: the coherent
+    P group velocity of summary["coherent"] (label "coherent"); where its interval spans more than a
+    factor GROUP_SPAN_MAX (an arrival picked at two or three distances) and the phase velocity's is
+    narrower, the phase velocity (label "coherent phase", which says why). (None, None, why not)
+    where there is none."""
     if is_perfect_lattice(summary.get("scene") or {}):
         return None, None, "perfect lattice: its own dispersion relation gives the velocity"
     p = (summary.get("coherent") or {}).get("P") or {}
-    v = p.get("group_velocity")
-    if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+    speeds = {kind: (p.get(f"{kind}_velocity"), p.get(f"{kind}_velocity_interval") or [None, None])
+              for kind in ("group", "phase")}
+    ok = {kind: v for kind, (v, _) in speeds.items() if isinstance(v, (int, float)) and v > 0 and math.isfinite(v)}
+    if not ok:
         notes = "; ".join(p.get("notes") or []) or "no coherent measurement in summary.json"
         return None, None, f"no measured P group velocity ({notes})"
-    return float(v), p.get("group_velocity_interval"), "coherent"
+    span = {kind: _span(speeds[kind][1]) for kind in ok}
+    if "group" in ok and (span["group"] <= GROUP_SPAN_MAX or span.get("phase", math.inf) >= span["group"]):
+        return float(ok["group"]), speeds["group"][1], "coherent"
+    return float(ok["phase"]), speeds["phase"][1], (
+        f"coherent phase (the P group velocity's interval spans a factor {span.get('group', math.inf):.3g}, "
+        f"its phase velocity's {span['phase']:.3g})")
+
+
+def _span(interval) -> float:
+    """hi / lo of an interval (inf where it is open)."""
+    lo, hi = interval
+    ok = all(isinstance(x, (int, float)) and math.isfinite(x) for x in (lo, hi)) and lo > 0
+    return hi / lo if ok else math.inf
 
 
 def per_realisation(idx, realisation):

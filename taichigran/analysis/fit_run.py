@@ -262,6 +262,8 @@ def _velocities(summary):
     v, _, why = ensemble.fit_velocity(summary)     # the coherent P group velocity (analysis.ensemble)
     if v is not None:
         out["coherent"] = v
+        if why != "coherent":
+            warn.append(f"the coherent velocity is the {why[len('coherent '):]}")
     elif not ensemble.is_perfect_lattice(_scene(summary)):
         warn.append(f"{why}: the fit uses the lattice's velocity, which a disordered packing need not share")
     ref = out.get("eq10")
