@@ -54,6 +54,11 @@ def test_fit_velocity_takes_the_phase_where_the_group_is_loose():
     assert "2.42" in label
     assert ens.fit_velocity(summary([1110.0, 1350.0]))[:2] == (1227.0, [1110.0, 1350.0])
     assert ens.fit_velocity(summary([None, None]))[0] == 1031.0     # an open interval: the phase
+    # a group velocity from one distance (no interval) or one a factor 3 wide is no measurement
+    for interval in ([None, None], [726.0, 2271.0]):
+        v, _, why = ens.fit_velocity({"scene": VACANCIES, "coherent": {"P": {
+            "group_velocity": 1284.0, "group_velocity_interval": interval, "phase_velocity": None}}})
+        assert v is None and "too loose to use: group 1284 m/s" in why
 
 
 def test_per_realisation_splits_a_group():

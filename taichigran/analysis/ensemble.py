@@ -95,25 +95,29 @@ def format_coherent(coherent_run: dict | None) -> list[str]:
 
 
 GROUP_SPAN_MAX = 1.5    # a group velocity whose 95 % interval spans more than this factor gives way to the phase
+SPAN_MAX = 2.0          # a velocity whose interval spans more than this factor (or is open) is not used
 
 
 def fit_velocity(summary: dict):
     """(v m/s, interval, label) for the fit of a packing other than the perfect lattice: the coherent
     P group velocity of summary["coherent"] (label "coherent"); where its interval spans more than a
     factor GROUP_SPAN_MAX (an arrival picked at two or three distances) and the phase velocity's is
-    narrower, the phase velocity (label "coherent phase", which says why). (None, None, why not)
-    where there is none."""
+    narrower, the phase velocity (label "coherent phase", which says why). Neither is used where its
+    interval is open or spans more than SPAN_MAX. (None, None, why not) where there is none."""
     if is_perfect_lattice(summary.get("scene") or {}):
         return None, None, "perfect lattice: its own dispersion relation gives the velocity"
     p = (summary.get("coherent") or {}).get("P") or {}
     speeds = {kind: (p.get(f"{kind}_velocity"), p.get(f"{kind}_velocity_interval") or [None, None])
               for kind in ("group", "phase")}
-    ok = {kind: v for kind, (v, _) in speeds.items() if isinstance(v, (int, float)) and v > 0 and math.isfinite(v)}
+    found = {kind: v for kind, (v, _) in speeds.items() if isinstance(v, (int, float)) and v > 0 and math.isfinite(v)}
+    span = {kind: _span(speeds[kind][1]) for kind in found}
+    ok = {kind: v for kind, v in found.items() if span[kind] <= SPAN_MAX}
     if not ok:
-        notes = "; ".join(p.get("notes") or []) or "no coherent measurement in summary.json"
-        return None, None, f"no measured P group velocity ({notes})"
-    span = {kind: _span(speeds[kind][1]) for kind in ok}
-    if "group" in ok and (span["group"] <= GROUP_SPAN_MAX or span.get("phase", math.inf) >= span["group"]):
+        notes = "; ".join(p.get("notes") or []) or ("no coherent measurement in summary.json" if not found else "")
+        loose = ", ".join(f"{kind} {found[kind]:.4g} m/s, interval a factor {span[kind]:.3g}" for kind in found)
+        return None, None, "no measured P group velocity (" + "; ".join(
+            x for x in (notes, loose and f"too loose to use: {loose}") if x) + ")"
+    if "group" in ok and (span["group"] <= GROUP_SPAN_MAX or "phase" not in ok or span["phase"] >= span["group"]):
         return float(ok["group"]), speeds["group"][1], "coherent"
     return float(ok["phase"]), speeds["phase"][1], (
         f"coherent phase (the P group velocity's interval spans a factor {span.get('group', math.inf):.3g}, "
