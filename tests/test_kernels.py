@@ -14,7 +14,7 @@ from taichigran.physics.wavelet import ricker
 from taichigran.simulation import kernels
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import Gather, integrate
-from taichigran.simulation.solver import Solver
+from taichigran.simulation.solver import Solver, mid_step
 
 R = 0.35e-3
 
@@ -125,8 +125,11 @@ def test_steps_are_the_reference_steppers(boundary, lattice, serial):
     tol = lambda x: 1e-12 * np.max(np.abs(x))
     assert np.max(np.abs(solver.state.displacement(steps) - u_ref)) < tol(u_ref)
     assert np.max(np.abs(solver.state.velocity() - v_ref)) < tol(v_ref)
-    trace = np.array([rec[n][1][model.receiver_ids[0]] for n in range(steps)])
-    assert np.max(np.abs(solver.record.trace.to_numpy()[0] - trace)) < tol(trace)
+    trace = np.array([rec[n][1][model.receiver_ids[0]] for n in range(steps)])       # the mid-step mean
+    half = solver.record.trace.to_numpy()[:1]                                          # v_{n+1/2}
+    before = np.concatenate([[v[model.receiver_ids[0]]], half[0, :-1]])[None]         # v_{-1/2}: the start
+    assert np.max(np.abs(0.5 * (before + half)[0] - trace)) < tol(trace)
+    assert np.array_equal(mid_step(half)[0, 1:], (0.5 * (before + half))[0, 1:])
     v_mid = np.array([rec[n][1] for n in range(steps)])                          # [steps, 3, 2]
     absorbed = solver.dt * np.sum(model.damping * v_mid ** 2)
     src = scene.source

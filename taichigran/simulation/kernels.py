@@ -9,12 +9,13 @@ One fused pass per step does, for every grain i at once (docs/model.md, 'Time in
             walls: -k_w u_i (bonded), or contacts too: Kn min(-n_e.u_i, overlap_e) n_e per touched edge e
     v_{n+1/2} = ((1 - a_i) v_{n-1/2} + dt/m_i F_i) / (1 + a_i),   a_i = c_i dt / 2 m_i
     u_{n+1}   = u_n + dt v_{n+1/2}        (and w, theta likewise with the torque, when Ks > 0)
-    source_work += dt v_mid . F_src,  absorbed += dt c_i v_mid^2,  trace[r, n] = v_mid
+    source_work += dt v_mid . F_src,  absorbed += dt c_i v_mid^2,  trace[r, n] = v_{n+1/2}
 with v_mid = (v_{n-1/2} + v_{n+1/2}) / 2 and F_src(t_n) = amplitude r_n direction, r_n read from a
 per-step table (the Ricker, or its pre-warped form: docs/time_dispersion.md). Forces are gathered per
 grain (each contact listed from both sides), so the pass needs no atomics but for the tallies. Fusing
-force, update, dashpots, source and receivers into one pass was chosen after measuring: it moves the
-fewest bytes per grain-step (docs/benchmarks.md, 'Memory bandwidth').
+force, update, dashpots and source into one pass was chosen after measuring: it moves the fewest
+bytes per grain-step (docs/benchmarks.md, 'Memory bandwidth'). The receivers' traces are written after
+the pass, on one thread (`record_traces`): the pass then reads no per-grain receiver field.
 
 Energy samples ride on the step: the step after sample n computes F(u_n) anyway, so it adds each
 grain's K_{n-1/2} and P_{n-1/2} to the sums when asked (`grain_energy`), and the sample costs a
@@ -65,6 +66,7 @@ class Scheme:
     amp_x: float                   # N, source amplitude times direction
     amp_y: float
     k_g: float = 0.0               # N/m, prestress stiffness -f0 / L (hertz; 0: the term compiled away)
+    receivers: int = 0             # distinct receiver grains (trace rows)
 
     @property
     def paired(self) -> bool:
@@ -90,7 +92,8 @@ class Scheme:
                    multi_source=len(model.source_ids) > 1, k_n=model.k_n, k_s=model.k_s, dt=dt,
                    h_m0=float(dt / model.mass[0]), source_id=int(model.source_id),
                    frequency=float(source.frequency), delay=float(source.delay),
-                   amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g))
+                   amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g),
+                   receivers=len(np.unique(model.receiver_ids)))
 
 
 class ModelFields:
@@ -101,8 +104,8 @@ class ModelFields:
     law), radius [N] m, h_i = dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
     with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
-    receiver_slot [N] (row of the trace, -1: none), wavelet [steps] (the source's r_n, `upload_wavelet`).
-    Receivers sharing a grain share its trace:
+    receiver_grain [R] (the grain of each trace row), wavelet [steps] (the source's r_n,
+    `upload_wavelet`). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 
     def __init__(self, model, scheme: Scheme, patterns=None):
@@ -136,9 +139,7 @@ class ModelFields:
             flag = np.zeros(n, np.int32)
             flag[model.source_ids] = 1
             self.source_flag = _upload(flag, ti.i32)
-        slot = np.full(n, -1, np.int32)
-        slot[self.receiver_grains] = np.arange(len(self.receiver_grains), dtype=np.int32)
-        self.receiver_slot = _upload(slot, ti.i32)
+        self.receiver_grain = _upload(np.append(self.receiver_grains, 0).astype(np.int32), ti.i32)
         self.wavelet = None
 
     def upload_wavelet(self, scheme: Scheme, steps: int, table: "np.ndarray | None" = None):
@@ -282,7 +283,7 @@ def source_force(sc: ti.template(), model: ti.template(), n: ti.i32):
 @ti.func
 def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
                n: ti.i32, i: ti.i32, sample: ti.template()):
-    """Step n of grain i: force, leapfrog with the mid-step dashpot, tallies, receiver trace; with
+    """Step n of grain i: force, leapfrog with the mid-step dashpot, tallies; with
     `sample`, grain i's share of the energy before the step from the force it computes anyway."""
     b = n % 2
     f, tau = contact_force(sc, model, state, record, b, i, True)
@@ -313,9 +314,15 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
         w_new = state.omega[i] + model.h_i[i] * tau
         state.omega[i] = w_new
         state.theta[1 - b, i] = state.theta[b, i] + sc.dt * w_new
-    r_slot = model.receiver_slot[i]
-    if r_slot >= 0:
-        record.trace[r_slot, n] = v_mid
+
+
+@ti.func
+def record_traces(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(), n: ti.i32):
+    """trace[r, n] = v_{n+1/2} of each receiver grain, after step n: out of the grains' pass, which
+    so reads no receiver field (the solver forms the mid-step mean, `Solver._result`). Called inside
+    a branch or a serial loop, so it runs on one thread, not as a parallel task of its own."""
+    for r in range(sc.receivers):
+        record.trace[r, n] = state.v[model.receiver_grain[r]]
 
 
 @ti.func
@@ -368,6 +375,8 @@ def fused_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
         else:
             for i in range(grains):
                 step_grain(sc, model, state, record, n0 + k, i, False)
+        if grains > 0:
+            record_traces(sc, model, state, record, n0 + k)
 
 
 @ti.kernel
@@ -387,6 +396,7 @@ def serial_steps(sc: ti.template(), model: ti.template(), state: ti.template(), 
         else:
             for i in range(sc.n):
                 step_grain(sc, model, state, record, n, i, False)
+        record_traces(sc, model, state, record, n)
 
 
 @ti.kernel

@@ -223,7 +223,8 @@ class Solver:
 
     def _result(self, series: dict, frames: "dict | None", wall: dict) -> Result:
         tally = self.record.read()
-        traces = self.record.trace.to_numpy()[: len(self.fields.receiver_grains)][self.fields.receiver_index]
+        half = self.record.trace.to_numpy()[: len(self.fields.receiver_grains)][self.fields.receiver_index]
+        traces = mid_step(half)
         raw = None
         if self.correction is not None:    # the inverse transform: [R, stepped, 2] -> [R, steps, 2]
             t = time.perf_counter()
@@ -252,3 +253,10 @@ class Solver:
                 f"energy grew without a source at step {n} (t = {n * self.dt:.3e} s): kinetic "
                 f"{kin:.3e} J against source work {work:.3e} J; the time step is unstable: lower "
                 f"[run] dt_safety or time_step (now {self.dt:.3e} s)")
+
+
+def mid_step(half: np.ndarray) -> np.ndarray:
+    """The mid-step velocity (v_{n-1/2} + v_{n+1/2}) / 2 at t_n [R, nt, 2] from the recorded v_{n+1/2}
+    [R, nt, 2] (m/s); the run starts at rest, v_{-1/2} = 0."""
+    before = np.concatenate([np.zeros_like(half[:, :1]), half[:, :-1]], axis=1)
+    return 0.5 * (before + half)

@@ -11,7 +11,7 @@
     omega  [N]           rad/s  spin at half steps                   } (Ks > 0)
 
 `Record`, what the pass writes down as it goes:
-    trace  [R, steps] vec2  m/s  mid-step velocity (v_{n-1/2} + v_{n+1/2}) / 2 at each receiver grain
+    trace  [R, steps] vec2  m/s  v_{n+1/2} of each receiver grain after step n (the solver forms the mid-step mean)
     the tallies, each a () f64 field whatever the precision (a 0-D field: Taichi sums it per thread
     and then once, where an entry of a 1-D field takes an atomic per grain, 20 times slower at 1e5
     grains), read by name (`Record.read`):
