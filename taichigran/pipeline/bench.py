@@ -135,12 +135,12 @@ def bandwidth() -> dict:
 def bytes_per_grain_step(model, precision) -> int:
     """Bytes a fused step must move per grain, neighbours' displacements assumed cached: the
     neighbour table (or its pattern byte, kernels.offset_patterns), own u read and u written (double
-    buffer), v read and written, the receiver slot; plus the stored normals and masses where they are
-    not compile-time constants."""
+    buffer), v read and written; plus the stored normals and masses where they are not compile-time
+    constants (the receivers' traces are written after the pass, a few grains a step)."""
     r = 4 if precision == "f32" else 8
     slots = model.neighbour.shape[1]
     table = 1 if kernels.offset_patterns(model) is not None else 4 * slots
-    total = table + 2 * r * 2 + 2 * r * 2 + 4
+    total = table + 2 * r * 2 + 2 * r * 2
     if not model.lattice:
         total += 2 * r * slots
     if not np.all(model.mass == model.mass[0]):
