@@ -189,91 +189,90 @@ def verlet_list(s: ti.template(), i, scale):
     s.xref[i] = s.x[i]
 
 
-@ti.kernel
-def refresh(s: ti.template(), scale: ti.f64):
-    """Rebuild the cell and Verlet lists if flags[2] asks for it or a contact may be missing from them."""
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        d2 = 0.0
-        for b in range(s.nb):
-            d2 = ti.max(d2, s.partd[b])
-        if 2 * ti.sqrt(d2) + 2 * s.ctl[R_MAX] * (scale - s.ctl[SCALE_BUILT]) > 0.95 * SKIN:
-            s.flags[2] = 1
-    for c in range(s.ncell * s.flags[2]):
-        s.cell_n[c] = 0
-    for i in range(s.n * s.flags[2]):
-        cx, cy = cell_of(s, s.x[i])
-        k = ti.atomic_add(s.cell_n[cx * s.grid.ncy + cy], 1)          # integer: the same set
-        if k < s.grid.cap:
-            s.cell_i[cx * s.grid.ncy + cy, k] = i
-        else:
-            s.flags[0] = 1
-    for c in range(s.ncell * s.flags[2]):
-        sort_cell(s, c)
-    for i in range(s.n * s.flags[2]):
-        verlet_list(s, i, scale)
-    for b in range(s.nb * s.flags[2]):
-        s.partd[b] = 0.0
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        if s.flags[2]:
-            s.ctl[SCALE_BUILT] = scale
-            s.flags[3] += 1
-        s.flags[2] = 0
+@ti.func
+def rebuild_wanted(s: ti.template(), scale):
+    """Set flags[2] if a contact may be missing from the lists (serial: the blocks' largest
+    displacements in order)."""
+    d2 = 0.0
+    for b in range(s.nb):
+        d2 = ti.max(d2, s.partd[b])
+    if 2 * ti.sqrt(d2) + 2 * s.ctl[R_MAX] * (scale - s.ctl[SCALE_BUILT]) > 0.95 * SKIN:
+        s.flags[2] = 1
+
+
+@ti.func
+def fill_cell(s: ti.template(), i):
+    """Grain i into its cell (an integer atomic: the same set whatever the order)."""
+    cx, cy = cell_of(s, s.x[i])
+    k = ti.atomic_add(s.cell_n[cx * s.grid.ncy + cy], 1)
+    if k < s.grid.cap:
+        s.cell_i[cx * s.grid.ncy + cy, k] = i
+    else:
+        s.flags[0] = 1
+
+
+@ti.func
+def built(s: ti.template(), scale):
+    """Serial: record a build (its radius scale, the count) and lower the request."""
+    if s.flags[2]:
+        s.ctl[SCALE_BUILT] = scale
+        s.flags[3] += 1
+    s.flags[2] = 0
 
 
 @ti.func
 def grain_force(s: ti.template(), i, scale):
-    """Grain i's force from its list's overlaps and the walls, its contacts and their overlap sum."""
-    ri = s.r0[i] * scale
+    """Grain i's force from its list's overlaps and the walls, its contacts and their overlap sum
+    (no branch on the overlap: a list entry out of contact adds zeros)."""
+    ri, xi = s.r0[i] * scale, s.x[i]
     fi = ti.Vector([0.0, 0.0], ti.f64)
     cnt, ovs = 0.0, 0.0
     for k in range(s.nc[i]):
         j = s.nl[i, k]
-        d = s.x[j] - s.x[i]
-        dist = d.norm()
-        ov = ri + s.r0[j] * scale - dist
-        if ov > 0:
-            cnt += 1.0
-            ovs += ov
-            if dist > 1e-12:
-                fi -= ov / dist * d
-    p = s.x[i]
-    fi[0] += ti.max(s.grid.x0 - (p[0] - ri), 0.0) - ti.max(p[0] + ri - s.grid.x1, 0.0)
-    fi[1] += ti.max(s.grid.y0 - (p[1] - ri), 0.0) - ti.max(p[1] + ri - s.grid.y1, 0.0)
+        d = s.x[j] - xi
+        dist = ti.max(ti.sqrt(d.dot(d)), 1e-12)
+        ov = ti.max(ri + s.r0[j] * scale - dist, 0.0)
+        fi -= ov / dist * d
+        cnt += ti.select(ov > 0, 1.0, 0.0)
+        ovs += ov
+    fi[0] += ti.max(s.grid.x0 - (xi[0] - ri), 0.0) - ti.max(xi[0] + ri - s.grid.x1, 0.0)
+    fi[1] += ti.max(s.grid.y0 - (xi[1] - ri), 0.0) - ti.max(xi[1] + ri - s.grid.y1, 0.0)
     return fi, cnt, ovs
 
 
-@ti.kernel
-def _forces(s: ti.template(), scale: ti.f64):
-    """f from the overlaps and the walls, then `sums`: F.v, |F|^2, |v|^2, max |F_i|, max |x_i - xref_i|^2,
-    contacts (each pair twice) and their overlaps."""
-    for b in range(s.nb):                        # per block in parallel, then the blocks in order
-        acc = ti.Vector([0.0] * 7, ti.f64)
-        for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, s.n)):
-            fi, cnt, ovs = grain_force(s, i, scale)
-            s.f[i] = fi
-            vi, dd = s.v[i], s.x[i] - s.xref[i]
-            acc[POWER] += fi.dot(vi)
-            acc[F2] += fi.dot(fi)
-            acc[V2] += vi.dot(vi)
-            acc[FMAX] = ti.max(acc[FMAX], fi.norm())
-            acc[DISP2] = ti.max(acc[DISP2], dd.dot(dd))
-            acc[CONTACTS] += cnt
-            acc[OVERLAP] += ovs
+@ti.func
+def block_forces(s: ti.template(), b, scale):
+    """f of block b's grains and its partial sums `part`: F.v, |F|^2, |v|^2, max |F_i|,
+    max |x_i - xref_i|^2, contacts (each pair twice) and their overlaps."""
+    acc = ti.Vector([0.0] * 7, ti.f64)
+    for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, s.n)):
+        fi, cnt, ovs = grain_force(s, i, scale)
+        s.f[i] = fi
+        vi, dd = s.v[i], s.x[i] - s.xref[i]
+        acc[POWER] += fi.dot(vi)
+        acc[F2] += fi.dot(fi)
+        acc[V2] += vi.dot(vi)
+        acc[FMAX] = ti.max(acc[FMAX], fi.dot(fi))
+        acc[DISP2] = ti.max(acc[DISP2], dd.dot(dd))
+        acc[CONTACTS] += cnt
+        acc[OVERLAP] += ovs
+    for c in ti.static(range(7)):
+        s.part[b, c] = acc[c]
+
+
+@ti.func
+def totals(s: ti.template()):
+    """Serial: `sums` from the blocks' partial sums, in block order (max |F_i| from its square)."""
+    out = ti.Vector([0.0] * 7, ti.f64)
+    for b in range(s.nb):
         for c in ti.static(range(7)):
-            s.part[b, c] = acc[c]
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        out = ti.Vector([0.0] * 7, ti.f64)
-        for b in range(s.nb):
-            for c in ti.static(range(7)):
-                if ti.static(c in (FMAX, DISP2)):
-                    out[c] = ti.max(out[c], s.part[b, c])
-                else:
-                    out[c] += s.part[b, c]
-        for c in ti.static(range(7)):
-            s.sums[c] = out[c]
+            if ti.static(c in (FMAX, DISP2)):
+                out[c] = ti.max(out[c], s.part[b, c])
+            else:
+                out[c] += s.part[b, c]
+    out[FMAX] = ti.sqrt(out[FMAX])
+    for c in ti.static(range(7)):
+        s.sums[c] = out[c]
 
 
 @ti.func
@@ -294,44 +293,117 @@ def fire_update(s: ti.template(), power, f2, v2):
         s.ctl[SINCE] = 0.0
 
 
+@ti.func
+def control(s: ti.template(), tolerance, may_stop):
+    """Serial: the convergence test (stop: freeze the packing), else FIRE's update."""
+    if s.ctl[STOPPED] == 0:
+        fmax, mean_f = s.sums[FMAX], 0.0
+        if s.sums[CONTACTS] > 0:
+            mean_f = s.sums[OVERLAP] / s.sums[CONTACTS]
+        residual = 0.0
+        if fmax > 0:
+            residual = fmax / mean_f if mean_f > 0 else ti.math.inf
+        s.ctl[RESIDUAL] = residual
+        s.ctl[STEPS] += 1
+        if may_stop and residual < tolerance:
+            s.ctl[STOPPED] = 1
+        else:
+            fire_update(s, s.sums[POWER], s.sums[F2], s.sums[V2])
+
+
+@ti.func
+def block_move(s: ti.template(), b):
+    """v <- cv v + cf F + dt F / m, x <- x + dt v for block b's grains, and their largest squared
+    displacement since the last list build."""
+    dt, cv, cf = s.ctl[DT], s.ctl[CV], s.ctl[CF]
+    d2 = s.partd[b]
+    for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, s.n)):
+        vi = cv * s.v[i] + (cf + dt * s.inv_m[i]) * s.f[i]
+        s.v[i] = vi
+        xi = s.x[i] + dt * vi
+        s.x[i] = xi
+        dd = xi - s.xref[i]
+        d2 = ti.max(d2, dd.dot(dd))
+    s.partd[b] = d2
+
+
 @ti.kernel
-def _fire(s: ti.template(), tolerance: ti.f64, may_stop: ti.i32):
-    """The convergence test (stop: freeze), else the FIRE update and the move v <- cv v + cf F + dt F / m,
-    x <- x + dt v, with the largest squared displacement since the last list build per block."""
+def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
+    """One FIRE step in one launch: the lists if a contact may be missing from them (`refresh`), the
+    forces and their sums (`_forces`), the control and the move (`_fire`)."""
     ti.loop_config(serialize=True)
     for _ in range(1):
-        if s.ctl[STOPPED] == 0:
-            fmax, mean_f = s.sums[FMAX], 0.0
-            if s.sums[CONTACTS] > 0:
-                mean_f = s.sums[OVERLAP] / s.sums[CONTACTS]
-            residual = 0.0
-            if fmax > 0:
-                residual = fmax / mean_f if mean_f > 0 else ti.math.inf
-            s.ctl[RESIDUAL] = residual
-            s.ctl[STEPS] += 1
-            if may_stop and residual < tolerance:
-                s.ctl[STOPPED] = 1
-            else:
-                fire_update(s, s.sums[POWER], s.sums[F2], s.sums[V2])
+        rebuild_wanted(s, scale)
+    for c in range(s.ncell * s.flags[2]):
+        s.cell_n[c] = 0
+    for i in range(s.n * s.flags[2]):
+        fill_cell(s, i)
+    for c in range(s.ncell * s.flags[2]):
+        sort_cell(s, c)
+    for i in range(s.n * s.flags[2]):
+        verlet_list(s, i, scale)
+    for b in range(s.nb * s.flags[2]):
+        s.partd[b] = 0.0
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        built(s, scale)
+    for b in range(s.nb):
+        block_forces(s, b, scale)
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        totals(s)
+        control(s, tolerance, may_stop)
     for b in range(s.nb):
         if s.ctl[STOPPED] == 0:
-            dt, cv, cf = s.ctl[DT], s.ctl[CV], s.ctl[CF]
-            d2 = s.partd[b]
-            for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, s.n)):
-                vi = cv * s.v[i] + (cf + dt * s.inv_m[i]) * s.f[i]
-                s.v[i] = vi
-                xi = s.x[i] + dt * vi
-                s.x[i] = xi
-                dd = xi - s.xref[i]
-                d2 = ti.max(d2, dd.dot(dd))
-            s.partd[b] = d2
+            block_move(s, b)
+
+
+@ti.kernel
+def refresh(s: ti.template(), scale: ti.f64):
+    """Rebuild the cell and Verlet lists if flags[2] asks for it or a contact may be missing from them."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        rebuild_wanted(s, scale)
+    for c in range(s.ncell * s.flags[2]):
+        s.cell_n[c] = 0
+    for i in range(s.n * s.flags[2]):
+        fill_cell(s, i)
+    for c in range(s.ncell * s.flags[2]):
+        sort_cell(s, c)
+    for i in range(s.n * s.flags[2]):
+        verlet_list(s, i, scale)
+    for b in range(s.nb * s.flags[2]):
+        s.partd[b] = 0.0
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        built(s, scale)
+
+
+@ti.kernel
+def _forces(s: ti.template(), scale: ti.f64):
+    """f from the overlaps and the walls, then their totals `sums` (`block_forces`)."""
+    for b in range(s.nb):                        # per block in parallel, then the blocks in order
+        block_forces(s, b, scale)
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        totals(s)
+
+
+@ti.kernel
+def _fire(s: ti.template(), tolerance: ti.f64, may_stop: ti.i32):
+    """The convergence test and FIRE update (`control`), then the move (`block_move`)."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        control(s, tolerance, may_stop)
+    for b in range(s.nb):
+        if s.ctl[STOPPED] == 0:
+            block_move(s, b)
 
 
 def step(s: Fields, scale: float, tolerance: float, may_stop: bool):
-    """One FIRE step on the device (no transfer): lists if needed, forces, control, move."""
-    refresh(s, scale)
-    _forces(s, scale)
-    _fire(s, tolerance, int(may_stop))
+    """One FIRE step on the device, one launch and no transfer: lists if needed, forces, control,
+    move."""
+    _step(s, scale, tolerance, int(may_stop))
 
 
 def build_lists(s: Fields, scale: float):
