@@ -52,6 +52,7 @@ FIRE = {"dt0": 0.05, "dt_max": 0.5, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alp
         "f_alpha": 0.99}
 # columns of the per-block partial sums `part` and of their totals `sums`
 POWER, F2, V2, FMAX, DISP2, CONTACTS, OVERLAP = range(7)
+SUMS = 7
 # entries of the device-side FIRE state `ctl`
 DT, ALPHA, SINCE, CV, CF, DT_MAX, DT_MIN, STOPPED, STEPS, RESIDUAL, SCALE_BUILT, R_MAX = range(12)
 
@@ -124,10 +125,10 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     vec = lambda: ti.Vector.field(2, ti.f64, shape=n)
     s = Fields(grid=g, n=n, nb=nb, ncell=ncell, x=vec(), v=vec(), f=vec(), xref=vec(),
                r0=ti.field(ti.f64, shape=n), inv_m=ti.field(ti.f64, shape=n),
-               nl=ti.field(ti.i32, shape=(n, SLOTS)), nc=ti.field(ti.i32, shape=n),
+               nl=ti.field(ti.i32, shape=(n, SLOTS + 1)), nc=ti.field(ti.i32, shape=n),
                cell_n=ti.field(ti.i32, shape=ncell), cell_i=ti.field(ti.i32, shape=(ncell, g.cap)),
-               flags=ti.field(ti.i32, shape=4), part=ti.field(ti.f64, shape=(nb, 7)),
-               partd=ti.field(ti.f64, shape=nb), sums=ti.field(ti.f64, shape=7),
+               flags=ti.field(ti.i32, shape=4), part=ti.field(ti.f64, shape=(nb, SUMS)),
+               partd=ti.field(ti.f64, shape=nb), sums=ti.field(ti.f64, shape=SUMS),
                ctl=ti.field(ti.f64, shape=12))
     s.x.from_numpy(np.ascontiguousarray(xy, dtype=np.float64))
     s.r0.from_numpy(np.ascontiguousarray(r, dtype=np.float64))
@@ -167,8 +168,11 @@ def sort_cell(s: ti.template(), c):
 
 @ti.func
 def verlet_list(s: ti.template(), i, scale):
-    """Grain i's list: the grains within (r_i + r_j) scale + SKIN, cells and members in order."""
+    """Grain i's list: the grains within (r_i + r_j) scale + SKIN, cells and members in order. No
+    branch on the distance: each candidate is written to the next free slot, which only a grain in
+    reach keeps (slot SLOTS is scratch; more than SLOTS in reach is an overflow)."""
     cx, cy = cell_of(s, s.x[i])
+    xi, ri = s.x[i], s.r0[i]
     cnt = 0
     for dx, dy in ti.ndrange((-1, 2), (-1, 2)):
         ax, ay = cx + dx, cy + dy
@@ -176,17 +180,14 @@ def verlet_list(s: ti.template(), i, scale):
             c = ax * s.grid.ncy + ay
             for k in range(ti.min(s.cell_n[c], s.grid.cap)):
                 j = s.cell_i[c, k]
-                if j != i:
-                    d = s.x[j] - s.x[i]
-                    reach = (s.r0[i] + s.r0[j]) * scale + SKIN
-                    if d.dot(d) < reach * reach:
-                        if cnt < SLOTS:
-                            s.nl[i, cnt] = j
-                        else:
-                            s.flags[1] = 1
-                        cnt += 1
+                d = s.x[j] - xi
+                reach = (ri + s.r0[j]) * scale + SKIN
+                s.nl[i, ti.min(cnt, SLOTS)] = j
+                cnt += ti.select((d.dot(d) < reach * reach) & (j != i), 1, 0)
+    if cnt > SLOTS:
+        s.flags[1] = 1
     s.nc[i] = ti.min(cnt, SLOTS)
-    s.xref[i] = s.x[i]
+    s.xref[i] = xi
 
 
 @ti.func
@@ -244,7 +245,7 @@ def grain_force(s: ti.template(), i, scale):
 def block_forces(s: ti.template(), b, scale):
     """f of block b's grains and its partial sums `part`: F.v, |F|^2, |v|^2, max |F_i|,
     max |x_i - xref_i|^2, contacts (each pair twice) and their overlaps."""
-    acc = ti.Vector([0.0] * 7, ti.f64)
+    acc = ti.Vector([0.0] * SUMS, ti.f64)
     for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, s.n)):
         fi, cnt, ovs = grain_force(s, i, scale)
         s.f[i] = fi
@@ -256,22 +257,22 @@ def block_forces(s: ti.template(), b, scale):
         acc[DISP2] = ti.max(acc[DISP2], dd.dot(dd))
         acc[CONTACTS] += cnt
         acc[OVERLAP] += ovs
-    for c in ti.static(range(7)):
+    for c in ti.static(range(SUMS)):
         s.part[b, c] = acc[c]
 
 
 @ti.func
 def totals(s: ti.template()):
     """Serial: `sums` from the blocks' partial sums, in block order (max |F_i| from its square)."""
-    out = ti.Vector([0.0] * 7, ti.f64)
+    out = ti.Vector([0.0] * SUMS, ti.f64)
     for b in range(s.nb):
-        for c in ti.static(range(7)):
+        for c in ti.static(range(SUMS)):
             if ti.static(c in (FMAX, DISP2)):
                 out[c] = ti.max(out[c], s.part[b, c])
             else:
                 out[c] += s.part[b, c]
     out[FMAX] = ti.sqrt(out[FMAX])
-    for c in ti.static(range(7)):
+    for c in ti.static(range(SUMS)):
         s.sums[c] = out[c]
 
 
