@@ -7,7 +7,7 @@ from conftest import make_scene
 from taichigran.backend import init_taichi
 from taichigran.cli import main
 from taichigran.errors import UserError
-from taichigran.geometry import disorder, fire
+from taichigran.geometry import disorder, fire, fire_kernels
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
 
@@ -159,11 +159,11 @@ def device_control(c, triples):
     out = []
     for power, f2, v2 in triples:
         sums = np.zeros(7)
-        sums[[fire.POWER, fire.F2, fire.V2]] = power, f2, v2
+        sums[[fire_kernels.POWER, fire_kernels.F2, fire_kernels.V2]] = power, f2, v2
         s.sums.from_numpy(sums)
-        fire._fire(s, 0.0, 0)                              # tolerance 0: never stops
+        fire_kernels._fire(s, 0.0, 0)                              # tolerance 0: never stops
         ctl = s.ctl.to_numpy()
-        out.append((ctl[fire.DT], ctl[fire.CV], ctl[fire.CF]))
+        out.append((ctl[fire.DT], ctl[fire_kernels.CV], ctl[fire_kernels.CF]))
     return out, ctl
 
 
