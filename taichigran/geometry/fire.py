@@ -98,10 +98,11 @@ def grid(xy: np.ndarray, r: np.ndarray, box) -> Grid:
 class Fields:
     """The relaxation's Taichi fields, lengths in D: positions x, velocities v and forces f [N, 2], the
     positions at the last list build xref [N, 2], final radii r0 [N], inverse masses inv_m [N]; the Verlet
-    list nl [N, SLOTS] with its lengths nc [N]; the cell list, counts cell_n [ncx ncy] and members
-    cell_i [ncx ncy, cap] (cell cx ncy + cy); flags [4] (cell overflow, list overflow, rebuild now,
-    rebuilds so far); per-block partial sums part [nb, 7] and largest squared displacements since the
-    last build partd [nb]; the totals sums [7] and the FIRE state ctl [12]."""
+    list nl [N, SLOTS + 1] (the last slot scratch) with its lengths nc [N]; the cell list, counts
+    cell_n [ncx ncy] and members cell_i [ncx ncy, cap] (cell cx ncy + cy); flags [4] (cell overflow,
+    list overflow, rebuild now, rebuilds so far); per-block partial sums part [nb, 7] and largest
+    squared displacements since the last build partd [nb]; the totals sums [7] and the FIRE state
+    ctl [12]."""
     grid: Grid
     n: int
     nb: int
