@@ -64,7 +64,7 @@ def test_the_resolved_material_is_recorded_and_parses_again(material, packing):
     (GLASS, {}, r"\[packing\] pressure: is required"),
     ({**GLASS, "normal_stiffness": 1e9}, {"pressure": 1e6}, r"\[material\] normal_stiffness: comes from"),
     ({"preset": "glass"}, {"pressure": 1e6}, r'\[packing\] pressure: applies to contact_law = "hertz"'),
-    (GLASS, {"pressure": 1e6, "kind": "random"}, r'\[packing\] kind: must be "hexagonal"'),
+    (GLASS, {"pressure": 1e6, "vacancy_fraction": 0.1}, r"\[packing\] vacancy_fraction: must be 0"),
     (GLASS, {"pressure": 1e11}, r"\[packing\] pressure: 1e\+11 Pa overlaps"),
 ])
 def test_hertz_scene_errors(material, packing, message):

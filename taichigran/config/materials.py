@@ -97,7 +97,9 @@ def check_boundary(material, kind: str, where: str):
 
 def hertz_values(material, packing, where: str) -> dict:
     """The Material fields of the working point of a `contact_law = "hertz"` scene: the lattice's
-    uniform contact under [packing] pressure (physics.hertz.lattice_working_point)."""
+    uniform contact under [packing] pressure (physics.hertz.lattice_working_point). A jittered or random
+    packing records the same values, the lattice's at its pressure, as a reference: its model takes
+    each contact's own springs from the compressed packing (geometry.pressed)."""
     def fail(table, key, what):
         raise UserError(f"{where}: [{table}] {key}: {what}")
 
@@ -107,10 +109,10 @@ def hertz_values(material, packing, where: str) -> dict:
                                   '"lunar")')
     if packing.pressure is None:
         fail("packing", "pressure", 'is required with contact_law = "hertz": the confining pressure (Pa)')
-    if packing.kind != "hexagonal" or packing.vacancy_fraction > 0:
-        fail("packing", "kind", 'must be "hexagonal" without vacancies with contact_law = "hertz" (a '
-                                "compressed disordered packing has per-contact springs, which the wave step "
-                                "does not take yet: docs/contacts.md)")
+    if packing.vacancy_fraction > 0:
+        fail("packing", "vacancy_fraction", 'must be 0 with contact_law = "hertz" (a vacancy unbalances the '
+                                            "working point; for a looser packing take kind = \"random\" with "
+                                            "target_porosity)")
     wp = hertz.lattice_working_point(packing.pressure, material.diameter, material.thickness,
                                      material.shear_modulus, material.poisson_ratio)
     if wp.overlap > 0.05 * material.diameter:

@@ -65,11 +65,12 @@ class Scheme:
     amp_x: float                   # N, source amplitude times direction
     amp_y: float
     k_g: float = 0.0               # N/m, prestress stiffness -f0 / L (hertz; 0: the term compiled away)
+    per_contact: bool = False      # springs k_n, k_t, k_g read per slot (compressed hertz packings)
 
     @property
     def paired(self) -> bool:
         """Linear springs on the lattice: opposite slots' normal forces computed as pairs."""
-        return self.lattice and not self.contact_law
+        return self.lattice and not self.contact_law and not self.per_contact
 
     @property
     def per_slot(self) -> bool:
@@ -90,7 +91,8 @@ class Scheme:
                    multi_source=len(model.source_ids) > 1, k_n=model.k_n, k_s=model.k_s, dt=dt,
                    h_m0=float(dt / model.mass[0]), source_id=int(model.source_id),
                    frequency=float(source.frequency), delay=float(source.delay),
-                   amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g))
+                   amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g),
+                   per_contact=model.per_contact)
 
 
 class ModelFields:
@@ -98,7 +100,8 @@ class ModelFields:
     neighbour [N, S] i32 (empty slots point to the grain itself, normal 0 there), or where a few
     patterns of offsets cover every grain, pattern [N] u8 and offsets [P, S] i32, normal [N, S] vec2
     (unless compiled in), mass [N] kg, h_m = dt/m [N] s/kg (unless uniform), overlap [N, S] m (contact
-    law), radius [N] m, h_i = dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
+    law), springs [N, S] vec3 (N/m: each slot's k_n, k_t, k_g, per_contact), radius [N] m, h_i =
+    dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
     with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
     receiver_slot [N] (row of the trace, -1: none), wavelet [steps] (the source's r_n, `upload_wavelet`).
@@ -120,6 +123,8 @@ class ModelFields:
             self.h_m = _upload(dt / model.mass, real)
         if scheme.contact_law:
             self.overlap = _upload(model.overlap, real)
+        if scheme.per_contact:
+            self.springs = _upload_vectors(model.slot_k, real)
         if scheme.rotation:
             self.radius = _upload(model.radius, real)
             self.h_i = _upload(dt / model.inertia, real)
@@ -127,8 +132,8 @@ class ModelFields:
         if scheme.walls:
             self.wall_k = _upload(model.wall_k, real, vector=True)
             if scheme.contact_law:
-                self.wall_edge_k = _upload4(model.wall_edge_k, real)
-                self.wall_overlap = _upload4(model.wall_overlap, real)
+                self.wall_edge_k = _upload_vectors(model.wall_edge_k, real)
+                self.wall_overlap = _upload_vectors(model.wall_overlap, real)
         if scheme.damped:
             self.damping = _upload(model.damping, real, vector=True)
             self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, vector=True)
@@ -167,9 +172,9 @@ def offset_patterns(model, most: int = 255):
     return pattern.ravel().astype(np.uint8), offsets[first].astype(np.int32)
 
 
-def _upload4(array: np.ndarray, dtype):
-    """A field of 4-vectors holding `array` [N, 4] (per box edge)."""
-    f = ti.Vector.field(4, dtype, shape=array.shape[0])
+def _upload_vectors(array: np.ndarray, dtype):
+    """A field of vectors holding `array` [..., k] (per box edge [N, 4], per slot's springs [N, S, 3])."""
+    f = ti.Vector.field(array.shape[-1], dtype, shape=array.shape[:-1])
     f.from_numpy(array.astype(np.float32 if dtype == ti.f32 else np.float64))
     return f
 
@@ -215,16 +220,27 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
                     if ti.static(count_open):
                         if j > i:              # each contact once (it sits in both grains' tables)
                             ti.atomic_add(record.open_contact_steps[None], 1.0)
-            f += sc.k_n * stretch * n0
+            if ti.static(sc.per_contact):
+                f += model.springs[i, s][0] * stretch * n0
+            else:
+                f += sc.k_n * stretch * n0
         if ti.static(sc.rotation):
             if j != i:                         # an empty slot has no tangential spring
                 t0 = ti.Vector([-n0[1], n0[0]])
                 slip = t0.dot(du) - model.radius[i] * state.theta[b, i] - model.radius[j] * state.theta[b, j]
-                f += sc.k_s * slip * t0
-                tau += model.radius[i] * sc.k_s * slip
-        if ti.static(sc.k_g != 0.0):           # prestress: k_g on the transverse stretch (0 in empty slots)
+                if ti.static(sc.per_contact):
+                    k_t = model.springs[i, s][1]
+                    f += k_t * slip * t0
+                    tau += model.radius[i] * k_t * slip
+                else:
+                    f += sc.k_s * slip * t0
+                    tau += model.radius[i] * sc.k_s * slip
+        if ti.static(sc.k_g != 0.0 or sc.per_contact):   # prestress on the transverse stretch (0: empty slots)
             tg = ti.Vector([-n0[1], n0[0]])
-            f += sc.k_g * tg.dot(du) * tg
+            if ti.static(sc.per_contact):
+                f += model.springs[i, s][2] * tg.dot(du) * tg
+            else:
+                f += sc.k_g * tg.dot(du) * tg
     if ti.static(sc.walls and not sc.contact_law):
         f -= model.wall_k[i] * ui
     if ti.static(sc.walls and sc.contact_law):     # walls are contacts: they push, never pull

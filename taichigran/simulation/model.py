@@ -11,7 +11,10 @@ working-point overlap, contact law only: the one that balances the grain's rest 
 Per contact slot (i, s), S slots per grain, padded with -1: `neighbour` [N, S], `normal` [N, S, 2]
 (unit vector from i to the neighbour at rest), `overlap` [N, S] (m, rest overlap, contact law only).
 With contact_law = "hertz" the springs are those of the working point (config/materials.py) and every
-contact adds the prestress stiffness `k_g` (N/m) on its transverse stretch (docs/contacts.md).
+contact adds the prestress stiffness `k_g` (N/m) on its transverse stretch (docs/contacts.md); on a
+jittered or random packing (compressed, `geometry.pressed`) each contact has its own: `contact_k`
+[M, 3] (N/m: k_n, k_t, k_g per contact of `packing.contacts`) and the same per slot `slot_k` [N, S, 3]
+(0 in empty slots), the scalars k_n, k_s then their means (k_g 0) and the walls the grains' own.
 Each contact appears twice, once from each side: forces are gathered per grain, without atomics.
 """
 from __future__ import annotations
@@ -25,6 +28,7 @@ import scipy.sparse.linalg as spla
 
 from taichigran.geometry import layer as layer_mod
 from taichigran.geometry.packing import CONTACT_TOLERANCE, Packing
+from taichigran.geometry.pressed import PressedPacking, pressed
 from taichigran.physics import lattice as theory
 
 
@@ -54,6 +58,8 @@ class Model:
     wall_edge_k: np.ndarray = None      # [N, 4] N/m, wall contact per edge (left, bottom, right, top)
     wall_overlap: np.ndarray = None     # [N, 4] m, its working-point overlap (contact law)
     k_g: float = 0.0                    # N/m, prestress stiffness -f0 / L of every contact (hertz)
+    contact_k: np.ndarray = None        # [M, 3] N/m, per-contact k_n, k_t, k_g (compressed hertz packings)
+    slot_k: np.ndarray = None           # [N, S, 3] N/m, the same per slot (0 in empty slots)
 
     def __post_init__(self):
         if self.wall_edge_k is None:
@@ -83,6 +89,11 @@ class Model:
         return self.k_s > 0
 
     @property
+    def per_contact(self) -> bool:
+        """Every contact has its own springs (`contact_k`, `slot_k`)."""
+        return self.contact_k is not None
+
+    @property
     def damped(self) -> bool:
         return bool(np.any(self.damping > 0))
 
@@ -102,9 +113,10 @@ class Model:
         """Linearised stiffness K (dof: ux, uy per grain, then theta per grain when rotating), so that
         the internal force is -K u and the potential energy 1/2 u.K u (`physics.lattice.stiffness`)."""
         i, j = self.packing.contacts.T
-        return theory.stiffness(self.n, i, j, self.packing.xy[j] - self.packing.xy[i], self.k_n,
-                                k_s=self.k_s if self.rotation else None, radius=self.radius,
-                                diagonal=self.wall_k.ravel(), k_g=self.k_g or None)
+        k_n, k_s, k_g = self.contact_k.T if self.per_contact else (self.k_n, self.k_s, self.k_g or None)
+        return theory.stiffness(self.n, i, j, self.packing.xy[j] - self.packing.xy[i], k_n,
+                                k_s=k_s if self.rotation else None, radius=self.radius,
+                                diagonal=self.wall_k.ravel(), k_g=k_g)
 
     def mass_vector(self) -> np.ndarray:
         m = np.repeat(self.mass, 2)
@@ -158,6 +170,8 @@ def merge(models: list) -> Model:
                  wall_k=cat("wall_k"), damping=cat("damping"), boundary=cat("boundary"),
                  wall_edge_k=cat("wall_edge_k"), wall_overlap=cat("wall_overlap"),
                  k_n=first.k_n, k_s=first.k_s, contact_law=first.contact_law, k_g=first.k_g,
+                 contact_k=cat("contact_k") if first.per_contact else None,
+                 slot_k=np.concatenate([pad(m.slot_k, 0.0) for m in models]) if first.per_contact else None,
                  source_id=first.source_id,
                  receiver_ids=np.concatenate([m.receiver_ids + o for m, o in zip(models, offsets)]),
                  dashpot_coefficient=first.dashpot_coefficient,
@@ -199,11 +213,19 @@ def build_model(scene, packing: Packing) -> Model:
                                      region=(scene.packing.width, scene.packing.height))
         packing = layer_ext.packing
     mat = scene.material
+    if mat.contact_law == "hertz" and scene.packing.kind != "hexagonal" and not isinstance(packing, PressedPacking):
+        packing = pressed(packing, mat, scene.packing.pressure)      # compressed, springs per contact
     radius = packing.radius
     mass = mat.density * np.pi * radius ** 2 * mat.thickness
     initial = mat.initial_overlap if mat.contact_law == "contact" else 0.0
     neighbour, normal, overlap, lattice = contact_table(packing, initial)
     wall_edge_k, damping, boundary, c_n = _boundary(scene, packing, mass, lattice, layer_ext)
+    k_n, k_s, k_g, contact_k, slot_k = mat.normal_stiffness, mat.shear_stiffness, mat.geometric_stiffness, None, None
+    if isinstance(packing, PressedPacking):    # each contact its own springs, each wall contact its own
+        contact_k, slot_k, lattice = packing.springs, slot_values(neighbour, packing.contacts, packing.springs), False
+        k_n, k_s, k_g = float(np.mean(contact_k[:, 0])), float(np.mean(contact_k[:, 1])), 0.0
+        wall_edge_k = packing.wall_k.copy()
+        boundary = np.where(np.any(wall_edge_k > 0, axis=1), 2, 0).astype(np.int8)
     wall_overlap = np.zeros_like(wall_edge_k)
     if mat.contact_law == "contact":
         wall_overlap = np.where(wall_edge_k > 0, wall_preload(normal, overlap), 0.0)
@@ -212,10 +234,9 @@ def build_model(scene, packing: Packing) -> Model:
     return Model(packing=packing, mass=mass, inertia=0.5 * mass * radius ** 2, radius=radius,
                  neighbour=neighbour, normal=normal, overlap=overlap,
                  wall_k=wall_edge_k[:, :2] + wall_edge_k[:, 2:], damping=damping,
-                 boundary=boundary, k_n=mat.normal_stiffness, k_s=mat.shear_stiffness,
-                 contact_law=mat.contact_law, source_id=source_id, receiver_ids=receiver_ids,
-                 dashpot_coefficient=c_n, lattice=lattice, wall_edge_k=wall_edge_k,
-                 wall_overlap=wall_overlap, k_g=mat.geometric_stiffness)
+                 boundary=boundary, k_n=k_n, k_s=k_s, contact_law=mat.contact_law, source_id=source_id,
+                 receiver_ids=receiver_ids, dashpot_coefficient=c_n, lattice=lattice, wall_edge_k=wall_edge_k,
+                 wall_overlap=wall_overlap, k_g=k_g, contact_k=contact_k, slot_k=slot_k)
 
 
 WALL_NORMALS = np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]])   # grain to left ... top
@@ -230,6 +251,18 @@ def wall_preload(normal: np.ndarray, overlap: np.ndarray) -> np.ndarray:
     part is balanced."""
     push = -np.einsum("ns,nsk->nk", overlap, normal)               # [N, 2] m, preload per Kn
     return np.maximum(push @ WALL_NORMALS.T, 0.0)
+
+
+def slot_values(neighbour: np.ndarray, contacts: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """[N, S, k] the per-contact `values` [M, k] of `contacts` [M, 2] in both slots of the neighbour
+    table [N, S] that hold the contact (0 in empty slots)."""
+    n, slots = neighbour.shape
+    key = np.where(neighbour >= 0, np.arange(n, dtype=np.int64)[:, None] * n + neighbour, -1).ravel()
+    order = np.argsort(key)
+    out = np.zeros((n * slots, values.shape[1]))
+    for a, b in (contacts.T, contacts.T[::-1]):
+        out[order[np.searchsorted(key[order], a.astype(np.int64) * n + b)]] = values
+    return out.reshape(n, slots, values.shape[1])
 
 
 def contact_table(packing: Packing, initial_overlap: float = 0.0):
