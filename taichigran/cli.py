@@ -20,7 +20,7 @@ from taichigran.errors import SimulationError, UserError
 from taichigran.io.paths import check_run_folder
 from taichigran.io.runfolder import load_fit, record_pictures
 from taichigran.physics.absorber import DEFAULT_POWER
-from taichigran.pipeline import absorption, api, bench, hertz_speeds, inspect_packing, run_scene, sweep
+from taichigran.pipeline import absorption, api, bench, hertz_speeds, hertz_waves, inspect_packing, run_scene, sweep
 from taichigran.viz import figures, fit_plot, movie, viewer
 
 FIELDS = ("vmag", "vx", "vy", "umag", "ux", "uy")
@@ -361,12 +361,20 @@ def add_hertz(sub):
     p.add_argument("--out", type=Path, default=hertz_speeds.OUT, help=f"output folder (default "
                    f"{hertz_speeds.OUT}; --out media refreshes the committed figure)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--waves", action="store_true", help="instead: a compressed random glass packing's P speed "
+                   "in the time loop against its static modulus (default pressures 1e5,1e6,1e7)")
     p.set_defaults(func=hertz_verb)
 
 
 def hertz_verb(args) -> int:
-    text, paths = hertz_speeds.measure(args.preset, hertz_speeds.check_pressures(args.pressures),
-                                       out=args.out, progress=not args.quiet)
+    if args.waves:
+        if args.preset != "glass":
+            raise UserError("--waves: measures glass beads only (leave out --preset)")
+        pressures = hertz_waves.PRESSURES if args.pressures is None else hertz_speeds.check_pressures(args.pressures)
+        text, paths = hertz_waves.measure(pressures, out=args.out, progress=not args.quiet)
+    else:
+        text, paths = hertz_speeds.measure(args.preset, hertz_speeds.check_pressures(args.pressures),
+                                           out=args.out, progress=not args.quiet)
     print(text)
     for p in paths:
         print(p)

@@ -50,7 +50,7 @@ def test_each_contact_has_its_own_springs_from_the_compressed_packing(built):
     assert np.allclose(k_t / k_n, 2 * (1 - 0.22) / (2 - 0.22), rtol=1e-12)  # Mindlin's ratio, same radius
     length = np.linalg.norm(p.xy[p.contacts[:, 1]] - p.xy[p.contacts[:, 0]], axis=1)
     assert np.allclose(k_n * p.overlap, 1.5 * (-k_g * length), rtol=1e-10)  # f0 = 2/3 k_n delta
-    for side, (a, b) in ((0, (0, 1)), (1, (1, 0))):                         # both slots of every contact
+    for a, b in ((0, 1), (1, 0)):                                          # both slots of every contact
         i, j = p.contacts[:, a], p.contacts[:, b]
         slot = np.argmax(model.neighbour[i] == j[:, None], axis=1)
         np.testing.assert_array_equal(model.slot_k[i, slot], model.contact_k)

@@ -89,3 +89,12 @@ def _load(path) -> PressedPacking | None:
                                   wall_k=z["wall_k"], wall_overlap=z["wall_overlap"], info=info)
     except (OSError, KeyError, ValueError):
         return None                        # unreadable: compress again
+
+
+def as_compressed(p: PressedPacking) -> compress.Compressed:
+    """`p` as `compress.Compressed` (its rest forces f0 = -k_g L), for `compress.moduli`."""
+    length = np.linalg.norm(p.xy[p.contacts[:, 1]] - p.xy[p.contacts[:, 0]], axis=1)
+    return compress.Compressed(xy=p.xy, radius=p.radius, box=p.box, contacts=p.contacts, overlap=p.overlap,
+                               force=-p.springs[:, 2] * length, wall_overlap=p.wall_overlap,
+                               pressure=p.info["pressure"], residual=p.info["residual_force_relative"],
+                               strain=p.info["strain"])
