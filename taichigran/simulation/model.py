@@ -220,12 +220,9 @@ def build_model(scene, packing: Packing) -> Model:
     initial = mat.initial_overlap if mat.contact_law == "contact" else 0.0
     neighbour, normal, overlap, lattice = contact_table(packing, initial)
     wall_edge_k, damping, boundary, c_n = _boundary(scene, packing, mass, lattice, layer_ext)
-    k_n, k_s, k_g, contact_k, slot_k = mat.normal_stiffness, mat.shear_stiffness, mat.geometric_stiffness, None, None
+    springs = {"k_n": mat.normal_stiffness, "k_s": mat.shear_stiffness, "k_g": mat.geometric_stiffness}
     if isinstance(packing, PressedPacking):    # each contact its own springs, each wall contact its own
-        contact_k, slot_k, lattice = packing.springs, slot_values(neighbour, packing.contacts, packing.springs), False
-        k_n, k_s, k_g = float(np.mean(contact_k[:, 0])), float(np.mean(contact_k[:, 1])), 0.0
-        wall_edge_k = packing.wall_k.copy()
-        boundary = np.where(np.any(wall_edge_k > 0, axis=1), 2, 0).astype(np.int8)
+        springs, lattice, wall_edge_k, boundary = _per_contact(packing, neighbour)
     wall_overlap = np.zeros_like(wall_edge_k)
     if mat.contact_law == "contact":
         wall_overlap = np.where(wall_edge_k > 0, wall_preload(normal, overlap), 0.0)
@@ -234,9 +231,20 @@ def build_model(scene, packing: Packing) -> Model:
     return Model(packing=packing, mass=mass, inertia=0.5 * mass * radius ** 2, radius=radius,
                  neighbour=neighbour, normal=normal, overlap=overlap,
                  wall_k=wall_edge_k[:, :2] + wall_edge_k[:, 2:], damping=damping,
-                 boundary=boundary, k_n=k_n, k_s=k_s, contact_law=mat.contact_law, source_id=source_id,
+                 boundary=boundary, contact_law=mat.contact_law, source_id=source_id,
                  receiver_ids=receiver_ids, dashpot_coefficient=c_n, lattice=lattice, wall_edge_k=wall_edge_k,
-                 wall_overlap=wall_overlap, k_g=k_g, contact_k=contact_k, slot_k=slot_k)
+                 wall_overlap=wall_overlap, **springs)
+
+
+def _per_contact(packing: PressedPacking, neighbour: np.ndarray):
+    """The Model's springs of a compressed packing (its contacts' own, per contact and per slot; the
+    scalars their means, no scalar prestress), not a lattice, and its walls: wall_edge_k [N, 4] the
+    wall contacts' own stiffness, boundary 2 on the grains that touch a wall."""
+    k = packing.springs
+    springs = {"contact_k": k, "slot_k": slot_values(neighbour, packing.contacts, k),
+               "k_n": float(np.mean(k[:, 0])), "k_s": float(np.mean(k[:, 1])), "k_g": 0.0}
+    boundary = np.where(np.any(packing.wall_k > 0, axis=1), 2, 0).astype(np.int8)
+    return springs, False, packing.wall_k.copy(), boundary
 
 
 WALL_NORMALS = np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]])   # grain to left ... top
