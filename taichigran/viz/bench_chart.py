@@ -1,14 +1,14 @@
 """The chart of the `bench` verb (docs/benchmarks.md, 'Throughput' and 'Accuracy against the time
-step'): throughput (grain-steps/s) of taichigran and of the NumPy reference stepper against the
-number of grains, and wall time per simulated microsecond against receiver-trace and envelope error,
-plain and with the time-dispersion correction (docs/time_dispersion.md)."""
+step'): throughput (grain-steps/s) of taichigran (bare step and scene path) and of the NumPy
+reference stepper against the number of grains (the numba peer is not a dependency: its figures,
+measured beside ours, are in the docs), and wall time per simulated microsecond against
+receiver-trace and envelope error, plain and with the time-dispersion correction
+(docs/time_dispersion.md)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 from taichigran.io.atomic import save_figure
-
-NUMBA_PARALLEL = 2.8e8           # grain-steps/s, docs/benchmarks.md, 'Peer codes' (numba, 2 cores)
 
 
 def bench_chart(result: dict, path: Path) -> Path:
@@ -36,10 +36,10 @@ def _throughput(ax, rows):
             continue
         n = [r["grains"] for r in sel]
         ax.plot(n, [r["taichi_default"] for r in sel], "o" + style, color="C0", label=f"taichigran {precision}")
+        if all("taichi_scene_path" in r for r in sel):
+            ax.plot(n, [r["taichi_scene_path"] for r in sel], "^" + style, color="C2",
+                    label=f"taichigran scene path {precision}")
         ax.plot(n, [r["numpy"] for r in sel], "s" + style, color="C1", label=f"NumPy {precision}")
-    ax.axhline(NUMBA_PARALLEL, color="grey", lw=0.8, ls=":")
-    ax.text(1e3, 2.9e8, "numba parallel, 2 cores (docs/benchmarks.md)", fontsize=7,
-            color="grey")
     ax.set(xscale="log", yscale="log", xlabel="grains", ylabel="grain-steps / s",
            title="Throughput (triangular lattice, this machine)")
     if rows:
