@@ -173,11 +173,11 @@ def test_energy_samples_ride_on_the_step(serial, every):
     period = solver.sample_period(every)
     assert period == {3: 2, 9: 8, 7: 7}[every]
     result = solver.run(energy_every=every)
-    alone = []
+    alone, again, done = [], solver_at(model, scene, u, v, steps=steps), 0
     for n in [*range(0, steps, period), steps]:        # the same states, stepped again, measured alone
-        again = solver_at(model, scene, u, v, steps=steps)
-        for k in range(n):
+        for k in range(done, n):
             again.fused_steps(k, 1)
+        done = n
         again.energy(n, 0)
         alone.append(again.record.series.to_numpy()[0])
     alone = np.array(alone)
