@@ -11,7 +11,7 @@ from conftest import make_scene
 from taichigran.geometry.build import build_packing
 from taichigran.geometry.packing import Packing
 from taichigran.physics.wavelet import ricker
-from taichigran.simulation import kernels
+from taichigran.simulation import fields, kernels
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import Gather, integrate
 from taichigran.simulation.solver import Solver, mid_step
@@ -196,8 +196,8 @@ def test_offset_patterns_are_the_neighbour_table():
                        source={"position": [6e-3, 3e-3]}, receivers=[{"position": [8e-3, 3e-3]}])
     one = model_mod.build_model(scene, build_packing(scene.packing, scene.material.diameter))
     model = model_mod.merge([one, one, one])
-    pattern, offsets = kernels.offset_patterns(model)
+    pattern, offsets = fields.offset_patterns(model)
     assert len(offsets) <= 16 and pattern.dtype == np.uint8
     assert np.array_equal(np.arange(model.n)[:, None] + offsets[pattern], model.neighbour_or_self())
-    assert kernels.offset_patterns(dataclasses.replace(model, lattice=False)) is None
-    assert kernels.offset_patterns(model, most=len(offsets) - 1) is None
+    assert fields.offset_patterns(dataclasses.replace(model, lattice=False)) is None
+    assert fields.offset_patterns(model, most=len(offsets) - 1) is None

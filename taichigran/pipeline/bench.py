@@ -35,7 +35,7 @@ from taichigran.io.atomic import save_json
 from taichigran.io.paths import check_file, check_folder, check_image
 from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, simulate
 from taichigran.pipeline.scale import RANDOM_GRAINS, run_scale, scale_table
-from taichigran.simulation import kernels, reference
+from taichigran.simulation import fields, reference
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
 from taichigran.viz.bench_chart import bench_chart
@@ -134,12 +134,12 @@ def bandwidth() -> dict:
 
 def bytes_per_grain_step(model, precision) -> int:
     """Bytes a fused step must move per grain, neighbours' displacements assumed cached: the
-    neighbour table (or its pattern byte, kernels.offset_patterns), own u read and u written (double
+    neighbour table (or its pattern byte, fields.offset_patterns), own u read and u written (double
     buffer), v read and written; plus the stored normals and masses where they are not compile-time
     constants (the receivers' traces are written after the pass, a few grains a step)."""
     r = 4 if precision == "f32" else 8
     slots = model.neighbour.shape[1]
-    table = 1 if kernels.offset_patterns(model) is not None else 4 * slots
+    table = 1 if fields.offset_patterns(model) is not None else 4 * slots
     total = table + 2 * r * 2 + 2 * r * 2
     if not model.lattice:
         total += 2 * r * slots

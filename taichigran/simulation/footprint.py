@@ -12,7 +12,7 @@ lattice; r = 4 or 8 bytes a real in the run's precision), as measured and modell
     set-up    the larger of 120 z       the contact table while it is built (both sides of every contact)
               and 850 z r_k             omega_max by ARPACK (the sparse matrix, up to spectrum.EXACT_UP_TO;
                                         r_k = 2.25 with tangential springs), else 120 (Lanczos fields)
-    state     4 S + r (7 + ...)         the Taichi fields of the time step (kernels.ModelFields, state.State)
+    state     4 S + r (7 + ...)         the Taichi fields of the time step (fields.ModelFields, state.State)
     traces    3 x 2 r x steps per receiver (the field, and its copies when written), and 32 x steps
               for the energy series (state.Record.series: room for a sample every step)
     frames    6 r + 16 per grain: the one frame in memory (frames stream to disk, io.frames)

@@ -1,5 +1,5 @@
 """The model: everything that does not change during a run, laid out for the kernels (NumPy arrays;
-`kernels.ModelFields` copies them into Taichi fields; what a step changes is the `state.State`).
+`fields.ModelFields` copies them into Taichi fields; what a step changes is the `state.State`).
 Built from a scene and its packing (`build_model`: the contact table, then the boundary).
 
 Per grain i (N grains): `mass` [N] (kg), `inertia` [N] (kg m^2, disks: m R^2 / 2), `radius` [N] (m),

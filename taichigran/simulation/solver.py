@@ -22,7 +22,8 @@ import taichi as ti
 from taichigran.backend import init_taichi
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
-from taichigran.simulation.kernels import ModelFields, Scheme
+from taichigran.simulation.fields import ModelFields, offset_patterns
+from taichigran.simulation.kernels import Scheme
 from taichigran.simulation.state import Record, Snapshot, State
 
 CHECKS = 64                            # blow-up checks (and energy read-backs) a run, at most
@@ -60,7 +61,7 @@ class Solver:
         self.serial = serial           # all steps between two stops in one single-threaded launch
         self.precision, self.threads = precision, threads
         self.K = steps_per_launch
-        patterns = kernels.offset_patterns(model)
+        patterns = offset_patterns(model)
         self.scheme = Scheme.of(model, source, dt=dt, precision=precision, patterns=patterns)
         self.state = State(model.n, self.scheme.real, model.rotation)
         self.fields = ModelFields(model, self.scheme, patterns)

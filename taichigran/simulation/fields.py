@@ -1,0 +1,103 @@
+"""The Model's arrays as Taichi fields in the run's precision, laid out for the kernels of
+`taichigran.simulation.kernels` (`ModelFields`), and the offset patterns that stand for a lattice's
+neighbour table (`offset_patterns`). SI units."""
+# no `from __future__ import annotations` here: Taichi reads annotations as objects
+
+import numpy as np
+import taichi as ti
+
+from taichigran.simulation.kernels import Scheme, ricker_table
+
+
+class ModelFields:
+    """The Model's arrays as fields in the run's precision, with the per-grain factors of the step:
+    neighbour [N, S] i32 (empty slots point to the grain itself, normal 0 there), or where a few
+    patterns of offsets cover every grain, pattern [N] u8 and offsets [P, S] i32, normal [N, S] vec2
+    (unless compiled in), mass [N] kg, h_m = dt/m [N] s/kg (unless uniform), overlap [N, S] m (contact
+    law), springs [N, S] vec3 (N/m: each slot's k_n, k_t, k_g, per_contact), radius [N] m, h_i =
+    dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
+    with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
+    damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
+    receiver_grain [R] (the grain of each trace row), wavelet [steps] (the source's r_n,
+    `upload_wavelet`). Receivers sharing a grain share its trace:
+    `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
+
+    def __init__(self, model, scheme: Scheme, patterns=None):
+        real, dt, n = scheme.real, scheme.dt, model.n
+        self.receiver_grains, self.receiver_index = np.unique(model.receiver_ids, return_inverse=True)
+        if scheme.patterned:
+            self.pattern = _upload(patterns[0], ti.u8)
+            self.offsets = _upload(patterns[1], ti.i32)
+        else:
+            self.neighbour = _upload(model.neighbour_or_self(), ti.i32)
+        if not scheme.lattice:
+            self.normal = _upload(model.normal, real, vector=True)
+        self.mass = _upload(model.mass, real)
+        if not scheme.uniform_mass:
+            self.h_m = _upload(dt / model.mass, real)
+        if scheme.contact_law:
+            self.overlap = _upload(model.overlap, real)
+        if scheme.per_contact:
+            self.springs = _upload_vectors(model.slot_k, real)
+        if scheme.rotation:
+            self.radius = _upload(model.radius, real)
+            self.h_i = _upload(dt / model.inertia, real)
+            self.inertia = _upload(model.inertia, real)
+        if scheme.walls:
+            self.wall_k = _upload(model.wall_k, real, vector=True)
+            if scheme.contact_law:
+                self.wall_edge_k = _upload_vectors(model.wall_edge_k, real)
+                self.wall_overlap = _upload_vectors(model.wall_overlap, real)
+        if scheme.damped:
+            self.damping = _upload(model.damping, real, vector=True)
+            self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, vector=True)
+        if scheme.multi_source:
+            flag = np.zeros(n, np.int32)
+            flag[model.source_ids] = 1
+            self.source_flag = _upload(flag, ti.i32)
+        self.receiver_grain = _upload(np.append(self.receiver_grains, 0).astype(np.int32), ti.i32)
+        self.wavelet = None
+
+    def upload_wavelet(self, scheme: Scheme, steps: int, table: "np.ndarray | None" = None):
+        """wavelet [steps]: the source's r_n at each step (dimensionless; the force is r_n times
+        amplitude and direction): `table`, or the Ricker r(t_n - delay) computed in the run's
+        precision exactly as the pass computed it before the table existed."""
+        self.wavelet = ti.field(scheme.real, shape=max(steps, 1))
+        if table is None:
+            ricker_table(scheme, self)
+        else:
+            self.wavelet.from_numpy(np.asarray(table, np.float32 if scheme.real == ti.f32 else np.float64))
+
+
+def offset_patterns(model, most: int = 255):
+    """The neighbour table as i + offsets[pattern[i], s]: (pattern [N] u8, offsets [P, S] i32), or
+    None when more than `most` patterns would be needed. A triangular lattice needs about a dozen
+    (inside, even and odd rows; edges; corners), whatever its size and realisations, so the pass
+    reads one byte a grain instead of the table's 4 S (docs/benchmarks.md, 'Memory bandwidth')."""
+    if not model.lattice:
+        return None
+    offsets = model.neighbour_or_self().astype(np.int64) - np.arange(model.n)[:, None]
+    key = offsets @ (np.int64(1000003) ** np.arange(offsets.shape[1], dtype=np.int64))   # wraps: checked below
+    _, first, pattern = np.unique(key, return_index=True, return_inverse=True)
+    if len(first) > most or not np.array_equal(offsets[first][pattern.ravel()], offsets):
+        return None
+    return pattern.ravel().astype(np.uint8), offsets[first].astype(np.int32)
+
+
+def _upload_vectors(array: np.ndarray, dtype):
+    """A field of vectors holding `array` [..., k] (per box edge [N, 4], per slot's springs [N, S, 3])."""
+    f = ti.Vector.field(array.shape[-1], dtype, shape=array.shape[:-1])
+    f.from_numpy(array.astype(np.float32 if dtype == ti.f32 else np.float64))
+    return f
+
+
+def _upload(array: np.ndarray, dtype, *, vector: bool = False):
+    """A field of `dtype` holding `array` (the last axis, of length 2, as vectors when `vector`)."""
+    if dtype in (ti.f32, ti.f64):
+        array = array.astype(np.float32 if dtype == ti.f32 else np.float64)
+    if vector:
+        f = ti.Vector.field(2, dtype, shape=array.shape[:-1])
+    else:
+        f = ti.field(dtype, shape=array.shape)
+    f.from_numpy(array)
+    return f
