@@ -176,6 +176,13 @@ def test_rings_projected_on_the_radiation_pattern_beat_the_noise():
     assert ring.phase_velocity == pytest.approx(v_ph, rel=0.05)
     # a lattice keeps its stations: its field is not one A(r) cos theta at 300-400 kHz
     assert not measure(*rings)["P"].projected
+    # rigid walls 12 mm above and below: the receivers off the axis meet the first echo early; the
+    # ring's window is its on-axis receivers', the ones that end sooner left out of the least squares
+    # (before, the ring's window ended with its nodal receivers' and the outer ring was lost); with the
+    # shorter windows the phase velocity scatters by about 5 % over seeds, so 10 % here
+    walled = measure(*rings, isotropic=True, box=(-40e-3, -12e-3, 40e-3, 12e-3))["P"]
+    assert walled.projected and len(walled.stations) == len(RINGS) and sum(s[3] for s in walled.stations) >= 3
+    assert walled.phase_velocity == pytest.approx(v_ph, rel=0.10)
 
 
 def test_one_realisation_of_a_disordered_packing_says_so():

@@ -70,7 +70,7 @@ class CoherentWave:
     extinction_interval: tuple
     finite: bool
     n_realisations: int
-    stations: tuple = ()        # (distance m, azimuth deg, snr at f0, used) per station on the rays
+    stations: tuple = ()        # (distance m, azimuth deg (NaN: a projected ring), snr at f0, used) per station
     notes: tuple = ()
     projected: bool = False     # stations are rings projected on the radiation pattern (stations.py)
 
@@ -261,12 +261,12 @@ def coherent_wave(t, velocity, table, unit, distance, *, wave, frequency, delay,
     notes = [note] if note else []
     if not choice[0].any():
         notes.append(f"the coherent {wave} wave is below {snr_min:g} times the averaging noise at every station")
-    stations = tuple((float(d), float(np.degrees(a)), float(s), bool(u))
-                     for d, a, s, u in zip(st.rbar, st.azimuth, snr, choice[0]))
+    stations = tuple((float(d), math.nan if ring else float(np.degrees(a)), float(s), bool(u))
+                     for d, a, s, u, ring in zip(st.rbar, st.azimuth, snr, choice[0], st.projected))
     return CoherentWave(**{**empty, "phase_velocity": v_ph, "phase_velocity_interval": v_ph_int,
                            "group_velocity": v_gr, "group_velocity_interval": v_gr_int,
                            "extinction_length": l_ext, "extinction_interval": l_int, "finite": finite},
-                        stations=stations, notes=tuple(notes), projected=st.projected)
+                        stations=stations, notes=tuple(notes), projected=bool(st.projected.any()))
 
 
 def measure(t, velocity, *, realisation, receiver_xy, receiver_distance, source_xy, direction, frequency,

@@ -30,7 +30,7 @@ SPEED_BRACKET = (0.5, 1.05)     # each wave's window speeds, in units of its Eq.
 METHOD = ("coherent field (the realisation average at each receiver), per wave on the rays within "
           "22.5 degrees of the force (P, radial) or its normal (S, transverse), or, for a random "
           "packing with rings of 8 or more receivers around the source, each ring projected on the "
-          "point force's radiation pattern (P: cos, S: sin of the angle from the force): phase and group "
+          "point force's radiation pattern (P: cos, S: -sin of the angle from the force): phase and group "
           "velocity at the source frequency from the phase of its spectrum against distance, l_ext "
           "from its amplitude's decay beyond 2D spreading, exp(-r / 2 l_ext); jackknife intervals")
 

@@ -259,7 +259,7 @@ def _velocities(summary):
         v = _get(summary, *keys)
         if is_number(v) and v > 0:
             out[name] = float(v)
-    v, _, why = ensemble.fit_velocity(summary)     # the coherent P group velocity (analysis.ensemble)
+    v, _, why = ensemble.fit_velocity(summary)     # the coherent P group (or phase) velocity: analysis.ensemble
     if v is not None:
         out["coherent"] = v
         if why != "coherent":

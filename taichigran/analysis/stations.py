@@ -1,5 +1,6 @@
-"""Receiver stations of an ensemble (issue 16): one receiver of a ring, the same place in every
-realisation, with its traces windowed around the coherent arrival, transformed, and averaged.
+"""Receiver stations of an ensemble (issue 16): one receiver (the same place in every realisation) or,
+in a random packing, one ring of receivers projected on the radiation pattern, with its traces
+windowed around the coherent arrival, transformed, and averaged.
 
 A ring of PROJECT_MIN or more receivers around the source (no gap wider than MAX_GAP) can instead be
 one station, its receivers projected on the point force's radiation pattern: P's radial velocity
@@ -80,7 +81,7 @@ class Stations:
     banded: np.ndarray = None       # [s, n_real, nt] traces band-passed for the envelope peak
     ring: np.ndarray = None         # [s] ring index (stations of one distance)
     search: np.ndarray = None       # [s, 2] sample range searched for the arrival
-    projected: bool = False         # stations are rings projected on the radiation pattern
+    projected: np.ndarray = None    # [s] bool: the station is a ring projected on the radiation pattern
 
 
 def _search(t, rbar, delay, speeds, t_end, lead):
@@ -125,15 +126,19 @@ def collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end, 
     force, unit = unit[-1], unit[:-1]
     comp = unit if wave == "P" else np.column_stack([-unit[:, 1], unit[:, 0]])
     groups = rings(unit, radius) if radius is not None else []
-    if groups:
-        x, r, az, t_end = _projected(velocity, table, unit, comp, force, distance, wave, groups, t_end)
-    else:
-        cos = np.abs(unit @ force)
-        on = np.flatnonzero(cos >= math.cos(CONE) if wave == "P" else cos <= math.sin(CONE))
-        if not on.size:
-            return None
-        x = np.stack([velocity[table[:, j]] @ comp[j] for j in on])           # [s, n_real, nt]
-        r, az, t_end = distance[table[:, on]].T, np.arctan2(unit[on, 1], unit[on, 0]), t_end[on]
+    in_ring = np.zeros(len(unit), bool)
+    for idx in groups:
+        in_ring[idx] = True
+    cos = np.abs(unit @ force)
+    on = np.flatnonzero((cos >= math.cos(CONE) if wave == "P" else cos <= math.sin(CONE)) & ~in_ring)
+    parts = [_projected(velocity, table, unit, comp, force, distance, wave, groups, t_end)] if groups else []
+    if on.size:                        # receivers of no ring: each on its own, on the cone's rays
+        parts.append((np.stack([velocity[table[:, j]] @ comp[j] for j in on]), distance[table[:, on]].T,
+                      np.arctan2(unit[on, 1], unit[on, 0]), t_end[on]))
+    if not parts:
+        return None
+    x, r, az, t_end = (np.concatenate(a) for a in zip(*parts))      # x [s, n_real, nt]
+    projected = np.arange(len(x)) < len(groups)
     x = band_pass(t, x[..., None], f0, PREFILTER)[..., 0]
     rbar = r.mean(axis=1)
     banded = band_pass(t, x[..., None], f0)[..., 0]
@@ -149,7 +154,7 @@ def collect(t, velocity, table, unit, distance, wave, f0, delay, speeds, t_end, 
     freqs = _grid(f0, float(np.max(tb[ok] - ta[ok])))
     spectra = np.stack([_spectra(t, x[i], (ta[i], tb[i]), freqs, 0.5 / f0) for i in np.flatnonzero(ok)])
     return Stations(freqs, int(np.argmin(np.abs(freqs - f0))), spectra, r[ok], rbar[ok], rays(az[ok]), az[ok],
-                    t, banded[ok], ring[ok], search[ok], projected=bool(groups))
+                    t, banded[ok], ring[ok], search[ok], projected=projected[ok])
 
 
 def rings(unit, radius):
@@ -169,17 +174,23 @@ def rings(unit, radius):
 
 def _projected(velocity, table, unit, comp, force, distance, wave, groups, t_end):
     """Per ring: the pattern-weighted amplitude [n_real, nt], each realisation's weighted distance,
-    the force's azimuth and the ring's last usable time."""
-    x, r = [], []
+    the force's azimuth and the ring's last usable time: that of its receivers on the cone's rays (as
+    the single-receiver stations would have it), the others that end sooner (a rigid wall near the
+    nodal line) left out of the least squares, which any subset of the ring keeps unbiased."""
+    x, r, ends = [], [], []
     for idx in groups:
         cos = unit[idx] @ force
         minus_sin = unit[idx, 0] * force[1] - unit[idx, 1] * force[0]   # theta from the force to the receiver
         p = cos if wave == "P" else minus_sin                            # S: -B sin(theta) along e_theta
+        end = t_end[idx][p * p >= math.cos(CONE) ** 2 * np.max(p * p)].min()
+        keep = t_end[idx] >= end
+        idx, p = idx[keep], p[keep]
         w = p / np.sum(p * p)
         x.append(sum(w[k] * (velocity[table[:, j]] @ comp[j]) for k, j in enumerate(idx)))
         r.append(distance[table[:, idx]] @ (p * p) / np.sum(p * p))
+        ends.append(end)
     az = np.full(len(groups), math.atan2(force[1], force[0]))
-    return np.stack(x), np.stack(r), az, np.array([t_end[idx].min() for idx in groups])
+    return np.stack(x), np.stack(r), az, np.array(ends)
 
 
 def average(st, keep, v_align):

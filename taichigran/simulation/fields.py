@@ -18,7 +18,7 @@ class ModelFields:
     dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
     with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
-    receiver_grain [R] (the grain of each trace row), wavelet [steps] (the source's r_n,
+    receiver_grain [R + 1] (the grain of each trace row, one pad entry), wavelet [steps] (the source's r_n,
     `upload_wavelet`). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 

@@ -259,5 +259,7 @@ class Solver:
 def mid_step(half: np.ndarray) -> np.ndarray:
     """The mid-step velocity (v_{n-1/2} + v_{n+1/2}) / 2 at t_n [R, nt, 2] from the recorded v_{n+1/2}
     [R, nt, 2] (m/s); the run starts at rest, v_{-1/2} = 0."""
-    before = np.concatenate([np.zeros_like(half[:, :1]), half[:, :-1]], axis=1)
-    return 0.5 * (before + half)
+    mid = half.copy()                      # in place: one copy of the traces, not three
+    mid[:, 1:] += half[:, :-1]
+    mid *= 0.5
+    return mid
