@@ -1,9 +1,12 @@
 """Shared helpers: small scenes built in code (SI units), run on Taichi's CPU arch."""
 import copy
 
+import numpy as np
 import pytest
+import taichi as ti
 
 from taichigran.config import scene as scene_mod
+from taichigran.simulation import kernels
 
 BASE = {
     "name": "test",
@@ -25,6 +28,14 @@ def make_scene(**tables):
         else:
             raw[name] = value
     return scene_mod.parse(raw, where="test.toml")
+
+
+def pass_forces_and_stiffness(solver, model, u, theta):
+    """(got, x): the fused pass's forces and torques [2N + N] of the solver's state buffer 0, and the
+    state x = [u, theta] they should equal -K x for (the model's stiffness matrix K)."""
+    force, torque = ti.Vector.field(2, ti.f64, shape=model.n), ti.field(ti.f64, shape=model.n)
+    kernels.forces(solver.scheme, solver.fields, solver.state, solver.record, 0, force, torque)
+    return np.concatenate([force.to_numpy().reshape(-1), torque.to_numpy()]), np.concatenate([u.reshape(-1), theta])
 
 
 @pytest.fixture

@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 import pytest
-import taichi as ti
-from conftest import make_scene
+from conftest import make_scene, pass_forces_and_stiffness
 from scipy.optimize import minimize_scalar
 
 from taichigran.config import materials
@@ -17,7 +16,6 @@ from taichigran.geometry import compress
 from taichigran.geometry.build import build_packing
 from taichigran.geometry.packing import hexagonal
 from taichigran.physics import hertz, lattice
-from taichigran.simulation import kernels
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
 
@@ -156,12 +154,8 @@ def test_kernel_forces_with_prestress_are_minus_k_u():
     u, theta = rng.normal(0, 1e-9, (model.n, 2)), rng.normal(0, 1e-6, model.n)
     solver.state.u.from_numpy(np.stack([u, np.zeros_like(u)]))
     solver.state.theta.from_numpy(np.stack([theta, np.zeros_like(theta)]))
-    force = ti.Vector.field(2, ti.f64, shape=model.n)
-    torque = ti.field(ti.f64, shape=model.n)
-    kernels.forces(solver.scheme, solver.fields, solver.state, solver.record, 0, force, torque)
-    x = np.concatenate([u.reshape(-1), theta])
+    got, x = pass_forces_and_stiffness(solver, model, u, theta)
     expect = -(model.stiffness_matrix() @ x)
-    got = np.concatenate([force.to_numpy().reshape(-1), torque.to_numpy()])
     tol = 1e-12 * np.max(np.abs(expect))
     assert np.max(np.abs(got - expect)) < tol
     bare = -(dataclasses.replace(model, k_g=0.0).stiffness_matrix() @ x)    # the prestress matters

@@ -6,15 +6,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-import taichi as ti
-from conftest import make_scene
+from conftest import make_scene, pass_forces_and_stiffness
 
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.geometry.pressed import PressedPacking
 from taichigran.physics.wavelet import ricker
 from taichigran.pipeline.run_scene import simulate
-from taichigran.simulation import kernels
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import integrate
 from taichigran.simulation.solver import Solver
@@ -82,11 +80,8 @@ def test_kernel_forces_of_per_contact_springs_are_minus_k_u(built):
     u, theta = rng.normal(0, 1e-9, (model.n, 2)), rng.normal(0, 1e-6, model.n)
     solver = solver_from(model, scene, u, theta)
     assert solver.scheme.per_contact and solver.scheme.per_slot and not solver.scheme.paired
-    force, torque = ti.Vector.field(2, ti.f64, shape=model.n), ti.field(ti.f64, shape=model.n)
-    kernels.forces(solver.scheme, solver.fields, solver.state, solver.record, 0, force, torque)
-    x = np.concatenate([u.reshape(-1), theta])
+    got, x = pass_forces_and_stiffness(solver, model, u, theta)
     expect = -(model.stiffness_matrix() @ x)
-    got = np.concatenate([force.to_numpy().reshape(-1), torque.to_numpy()])
     tol = 1e-12 * np.max(np.abs(expect))
     assert np.max(np.abs(got - expect)) < tol
     no_prestress = dataclasses.replace(model, contact_k=model.contact_k * [1, 1, 0])

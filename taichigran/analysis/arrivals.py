@@ -49,13 +49,19 @@ def pick(t: np.ndarray, velocity: np.ndarray, frequency: float, t_min: float = 0
     last = len(t) if t_max is None else min(int(np.searchsorted(t, t_max)), len(t))
     if last - first < 3:
         return None
-    seg = env[first:last]
+    return first_peak(t, env, first, last)
+
+
+def first_peak(t: np.ndarray, y: np.ndarray, first: int, last: int | None = None) -> float | None:
+    """The time (s) of the first local maximum of y[first:last] that reaches half the largest there,
+    refined by a parabola through the three samples around it; None where there is none."""
+    seg = y[first:last]
     peaks = np.nonzero((seg[1:-1] >= seg[:-2]) & (seg[1:-1] > seg[2:]))[0] + 1
     peaks = peaks[seg[peaks] >= 0.5 * seg.max()]
     if not len(peaks):
         return None
     k = first + int(peaks[0])
-    y0, y1, y2 = env[k - 1], env[k], env[k + 1]
+    y0, y1, y2 = y[k - 1], y[k], y[k + 1]
     den = y0 - 2 * y1 + y2
     shift = 0.5 * (y0 - y2) / den if den != 0 else 0.0
     return float(t[k] + np.clip(shift, -1, 1) * (t[1] - t[0]))

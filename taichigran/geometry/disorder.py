@@ -40,7 +40,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -165,21 +165,34 @@ def cache_key(params: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
-def _save(path: Path, p: DisorderedPacking):
-    save_npz(path, xy=p.xy, radius=p.radius, contacts=p.contacts, overlap=p.overlap,
-             box=np.array(p.box), info=np.array(json.dumps(p.info)))
+def cached(path: Path | None, cls, make, what: str):
+    """The packing of class `cls` (a Packing with `info`) stored at `path`, or `make()` written there;
+    a cache that cannot be read is made again, one that cannot be written is a warning (the packing
+    itself is still returned). Stored as an npz of the dataclass's arrays, `info` as JSON."""
+    out = _load(path, cls) if path is not None and path.is_file() else None
+    if out is None:
+        out = make()
+        if path is not None:
+            try:
+                _save(path, out)
+            except OSError as err:
+                print(f"taichigran: {what} cache not written ({err})", file=sys.stderr)
+    return out
 
 
-def _load(path: Path) -> DisorderedPacking | None:
+def _save(path: Path, p):
+    arrays = {f.name: np.asarray(getattr(p, f.name)) for f in fields(p) if f.name != "info"}
+    save_npz(path, **arrays, info=np.array(json.dumps(p.info)))
+
+
+def _load(path: Path, cls):
     try:
         with np.load(path) as z:
-            info = json.loads(str(z["info"]))
-            info["cached"] = True
-            return DisorderedPacking(xy=z["xy"], radius=z["radius"], contacts=z["contacts"],
-                                     overlap=z["overlap"], box=tuple(float(b) for b in z["box"]),
-                                     info=info)
+            kw = {f.name: z[f.name] for f in fields(cls) if f.name != "info"}
+            kw["box"] = tuple(float(b) for b in kw["box"])
+            return cls(**kw, info={**json.loads(str(z["info"])), "cached": True})
     except (OSError, KeyError, ValueError):
-        return None                        # unreadable: regenerate
+        return None                        # unreadable: made again
 
 
 # ----------------------------------------------------------------------------------------------
@@ -193,15 +206,9 @@ def build(scene_packing, diameter: float, *, arch: str = "cpu", progress: bool =
     params = {"kind": p.kind, "width": p.width, "height": p.height, "diameter": diameter,
               "radius_spread": p.radius_spread, "target_porosity": p.target_porosity, "seed": p.seed}
     folder = cache_dir() if cache else None
-    path = folder / f"{cache_key(params)}.npz" if folder else None    # the relaxed packing only:
-    base = _load(path) if path is not None and path.is_file() else None  # vacancies are cheap
-    if base is None:
-        base = generate(**params, arch=arch, progress=progress)
-        if path is not None:
-            try:
-                _save(path, base)
-            except OSError as err:
-                print(f"taichigran: packing cache not written ({err})", file=sys.stderr)
+    path = folder / f"{cache_key(params)}.npz" if folder else None
+    # the relaxed packing only is cached: vacancies are cheap
+    base = cached(path, DisorderedPacking, lambda: generate(**params, arch=arch, progress=progress), "packing")
     return with_vacancies(base, p.vacancy_fraction, p.seed)
 
 

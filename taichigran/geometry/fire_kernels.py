@@ -208,10 +208,10 @@ def block_move(s: ti.template(), b):
     s.partd[b] = d2
 
 
-@ti.kernel
-def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
-    """One FIRE step in one launch: the lists if a contact may be missing from them (`refresh`), the
-    forces and their sums (`_forces`), the control and the move (`_fire`)."""
+@ti.func
+def rebuild_lists(s: ti.template(), scale):
+    """The launch's first tasks, inlined at the top of `_step` and `refresh` (so each loop stays a
+    parallel task of its own): whether to rebuild, then, when asked, the cell and Verlet lists."""
     ti.loop_config(serialize=True)
     for _ in range(1):
         rebuild_wanted(s, scale)
@@ -228,6 +228,13 @@ def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
     ti.loop_config(serialize=True)
     for _ in range(1):
         built(s, scale)
+
+
+@ti.kernel
+def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
+    """One FIRE step in one launch: the lists if a contact may be missing from them (`refresh`), the
+    forces and their sums (`_forces`), the control and the move (`_fire`)."""
+    rebuild_lists(s, scale)
     for b in range(s.nb):
         block_forces(s, b, scale)
     ti.loop_config(serialize=True)
@@ -242,22 +249,7 @@ def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
 @ti.kernel
 def refresh(s: ti.template(), scale: ti.f64):
     """Rebuild the cell and Verlet lists if flags[2] asks for it or a contact may be missing from them."""
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        rebuild_wanted(s, scale)
-    for c in range(s.ncell * s.flags[2]):
-        s.cell_n[c] = 0
-    for i in range(s.n * s.flags[2]):
-        fill_cell(s, i)
-    for c in range(s.ncell * s.flags[2]):
-        sort_cell(s, c)
-    for i in range(s.n * s.flags[2]):
-        verlet_list(s, i, scale)
-    for b in range(s.nb * s.flags[2]):
-        s.partd[b] = 0.0
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        built(s, scale)
+    rebuild_lists(s, scale)
 
 
 @ti.kernel

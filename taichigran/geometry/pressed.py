@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from taichigran.geometry import compress, disorder
 from taichigran.geometry.packing import Packing
-from taichigran.io.atomic import save_npz
 
 VERSION = 1                # part of the cache key: bump when the compression changes its output
 
@@ -40,19 +38,8 @@ def pressed(packing: Packing, material, pressure: float, *, cache: bool = True) 
     (config.scene.Material: shear_modulus, poisson_ratio, thickness), cached on disk."""
     folder = disorder.cache_dir() if cache else None
     path = folder / f"pressed-{_key(packing, material, pressure)}.npz" if folder else None
-    if path is not None and path.is_file():
-        out = _load(path)
-        if out is not None:
-            return out
-    out = _compressed(packing, material, pressure)
-    if path is not None:
-        try:
-            save_npz(path, xy=out.xy, radius=out.radius, contacts=out.contacts, overlap=out.overlap,
-                     box=np.array(out.box), springs=out.springs, wall_k=out.wall_k,
-                     wall_overlap=out.wall_overlap, info=np.array(json.dumps(out.info)))
-        except OSError as err:
-            print(f"taichigran: compressed packing cache not written ({err})", file=sys.stderr)
-    return out
+    return disorder.cached(path, PressedPacking, lambda: _compressed(packing, material, pressure),
+                           "compressed packing")
 
 
 def _compressed(packing: Packing, material, pressure: float) -> PressedPacking:
@@ -78,17 +65,6 @@ def _key(packing: Packing, material, pressure: float) -> str:
                          "pressure": pressure, "thickness": material.thickness, "g": material.shear_modulus,
                          "nu": material.poisson_ratio}, sort_keys=True).encode())
     return h.hexdigest()[:24]
-
-
-def _load(path) -> PressedPacking | None:
-    try:
-        with np.load(path) as z:
-            info = {**json.loads(str(z["info"])), "cached": True}
-            return PressedPacking(xy=z["xy"], radius=z["radius"], contacts=z["contacts"], overlap=z["overlap"],
-                                  box=tuple(float(b) for b in z["box"]), springs=z["springs"],
-                                  wall_k=z["wall_k"], wall_overlap=z["wall_overlap"], info=info)
-    except (OSError, KeyError, ValueError):
-        return None                        # unreadable: compress again
 
 
 def as_compressed(p: PressedPacking) -> compress.Compressed:

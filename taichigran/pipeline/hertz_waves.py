@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from taichigran.analysis import arrivals
 from taichigran.config import materials
 from taichigran.config import scene as scene_mod
 from taichigran.geometry import compress, pressed
@@ -93,17 +94,8 @@ def wave_speed(sim, frequency: float) -> dict:
 def first_peak(t: np.ndarray, x: np.ndarray, t_min: float) -> float | None:
     """The time (s) of the first local maximum of x after t_min that reaches half the largest value
     there: the main lobe of the coherent P pulse (which the Ricker's force makes positive along the
-    P polarisation), refined by a parabola through the three samples around it."""
-    first = int(np.searchsorted(t, t_min))
-    seg = x[first:]
-    peaks = np.nonzero((seg[1:-1] >= seg[:-2]) & (seg[1:-1] > seg[2:]))[0] + 1
-    peaks = peaks[seg[peaks] >= 0.5 * seg.max()]
-    if not len(peaks):
-        return None
-    k = first + int(peaks[0])
-    y0, y1, y2 = x[k - 1], x[k], x[k + 1]
-    den = y0 - 2 * y1 + y2
-    return float(t[k] + (np.clip(0.5 * (y0 - y2) / den, -1, 1) if den != 0 else 0.0) * (t[1] - t[0]))
+    P polarisation), refined by a parabola through the three samples around it (`arrivals.first_peak`)."""
+    return arrivals.first_peak(t, x, int(np.searchsorted(t, t_min)))
 
 
 def measure(pressures=PRESSURES, seed: int = 1, *, out: Path = OUT, progress: bool = True):
