@@ -114,7 +114,7 @@ def add_fit(sub):
 
 
 def fit_verb(args) -> int:
-    result = fit_run_mod.fit_run(args.run_dir, model=args.model, velocity=args.velocity,
+    result = fit_run_mod.fit_run(args.run_dir, model=args.model, velocity=args.velocity, progress=True,
                                  window=args.window, smoothing=args.smoothing,
                                  fit_absorption=True if args.fit_absorption else None, plot=fit_plot.plot_fit)
     print(fit_plot.format_table(result))

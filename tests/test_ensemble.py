@@ -136,7 +136,7 @@ def test_fit_run_uses_the_coherent_velocity_and_the_realisations(tmp_path):
     (run / "summary.json").write_text(json.dumps(summary))
     out = fit_run.fit_run(run)
     g = out["groups"][0]
-    assert g["velocity_source"] == "coherent" and g["velocity"] == 1000.0
+    assert g["velocity_source"] == "coherent group" and g["velocity"] == 1000.0
     lo, hi = g["interval_realisations"]
     assert lo < g["interval"][0] and hi > g["interval"][1]
     assert g["realisation_spread"]["n_units"] == 4
@@ -163,3 +163,26 @@ def test_interval_coverage_of_a_run_folder(tmp_path):
     assert g["profile"]["n"] == g["combined"]["n"] == 4
     assert g["combined"]["covered"] >= g["profile"]["covered"]
     assert out["pooled"]["combined"]["n"] == 4
+
+
+def test_fit_run_says_which_coherent_velocity_and_writes_under_its_name(tmp_path, capsys):
+    """Where the group velocity's interval is loose and the phase velocity's tight, fit.json's
+    velocity_source says "coherent phase"; `name` puts the fit in <name>.json beside fit.json, and
+    `progress` reports each receiver group."""
+    import json
+
+    from taichigran.analysis import fit_run
+
+    run = ensemble_run(tmp_path / "r", 4)
+    summary = json.loads((run / "summary.json").read_text())
+    summary["scene"]["packing"] = VACANCIES["packing"]
+    summary["coherent"] = {"P": {"group_velocity": 1227.0, "group_velocity_interval": [789.0, 1909.0],
+                                 "phase_velocity": 1031.0, "phase_velocity_interval": [933.0, 1139.0],
+                                 "finite": False, "notes": []}}
+    (run / "summary.json").write_text(json.dumps(summary))
+    out = fit_run.fit_run(run, name="fit_free", progress=True)
+    assert (run / "fit_free.json").is_file() and not (run / "fit.json").exists()
+    g = out["groups"][0]
+    assert g["velocity_source"] == "coherent phase" and g["velocity"] == 1031.0
+    assert out["transport"]["vp_source"] == "coherent phase"
+    assert "receiver group 1/1" in capsys.readouterr().err

@@ -54,6 +54,9 @@ def cache_in_tmp(tmp_path, monkeypatch):
     ('"packing.vacancy_fraction" = [0.1, 2.0]', "", "vacancy_fraction"),  # a value the scene refuses
     ('"nowhere.key" = [1]', "", "TABLE.KEY"),
     ('"packing.seed" = [1]', "workers = 3", "unknown key"),
+    ('"packing.seed" = [1]', 'models = ["free", "nope"]', "not a fit model"),
+    ('"packing.seed" = [1]', 'models = ["free", "free"]', "repeated models"),
+    ('"packing.seed" = [1]', 'models = "free"', "non-empty list"),
 ])
 def test_bad_sweep_files_fail_in_one_line(tmp_path, grid, extra, needle):
     path = write_sweep(tmp_path, grid, extra)
@@ -196,3 +199,28 @@ def test_sweep_path_mistakes_fail_in_one_line_before_anything_runs(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0], err
     assert not (tmp_path / "out").exists() and (tmp_path / "file").read_text() == "x"
+
+
+def test_a_sweep_with_several_models_fits_each_and_draws_the_map(tmp_path):
+    """models = [...]: each point fitted by every model (fit.json the first, fit_<model>.json the
+    others), a table row per model, and for a grid that leaves the packing alone the map (map.png,
+    map.md) instead of the porosity chart; a missing model's fit is all a rerun redoes."""
+    path = write_sweep(tmp_path, '"source.frequency" = [300e3, 400e3]',
+                       'models = ["free", "lattice"]\n[set]\n"packing.vacancy_fraction" = 0.1\n"run.duration" = 40e-6')
+    out = tmp_path / "out"
+    first = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert first["ran"] == 2
+    for point in (out / "points").iterdir():
+        assert json.loads((point / "fit.json").read_text())["primary_model"] == "free"
+        assert json.loads((point / "fit_lattice.json").read_text())["primary_model"] == "lattice"
+        assert (point / "fit_lattice.png").is_file()
+    models = {(r["source.frequency"], r["model"]) for r in first["rows"]}
+    assert models == {(f, m) for f in (300e3, 400e3) for m in ("free", "lattice")}
+    assert (out / "map.png").is_file() and not (out / "sweep.png").exists()
+    text = (out / "map.md").read_text()
+    assert "| 300 | free | 2.1 |" in text and "| 400 | lattice | 2.1 |" in text
+    victim = sorted((out / "points").iterdir())[0]
+    (victim / "fit_lattice.json").unlink()
+    again = sweep_mod.run_sweep(path, workers=0, progress=False)
+    assert _results(again)[1][victim.name] == "fitted" and again["ran"] == 1
+    assert _results(again)[0] == _results(first)[0]

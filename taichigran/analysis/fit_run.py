@@ -41,6 +41,7 @@ from taichigran.errors import UserError
 from taichigran.io.atomic import save_json
 from taichigran.io.paths import check_run_folder
 from taichigran.io.runfolder import digest, json_safe, load_summary, load_traces
+from taichigran.progress import Progress
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,7 @@ class _Run:
     models: list
     primary: str
     velocity: float | tuple     # m/s, or (low, high) m/s to fit it
-    velocity_label: str         # where the velocity came from ("group", "user", "fit", ...)
+    velocity_label: str         # where the velocity came from ("group", "coherent phase", "user", ...)
     available: dict             # {velocity choice: m/s} from summary.json
     transport: transport.Transport | None = None    # [fit] model = "elastic": its table
 
@@ -80,6 +81,11 @@ class _Run:
         """What `fit_one` (analysis.sensitivity) fits for `model`: "free" or "box" (Eq. 2), or the
         tabulated Transport."""
         return self.transport if self.transport is not None and model == self.transport.model else model
+
+    @property
+    def choice(self) -> str:
+        """The velocity's key in `available` ("coherent" for "coherent group" and "coherent phase")."""
+        return self.velocity_label.split()[0]
 
     @property
     def smoothing_s(self) -> float:
@@ -99,7 +105,7 @@ class _Run:
 
 
 def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, fit_absorption=None,
-            config=None, plot=None) -> dict:
+            config=None, plot=None, name: str = "fit", progress: bool = False) -> dict:
     """Fit the mean free path of every receiver group of a run folder; writes fit.json.
 
     model: "auto" | "free" | "box" | "both" | "elastic" (config.fit); velocity: "auto" | "eq10" |
@@ -108,6 +114,8 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     [fit] table via parse_fit_table), else from the scene's own [fit] table stored in summary.json,
     else the FitConfig defaults.
     plot: None, or a function (path, FitFigure) that draws fit.png (`taichigran.viz.fit_plot.plot_fit`).
+    name: the files' stem, fit.json and fit.png by default (a sweep keeps other models' fits beside it
+    as fit_<model>.json). progress: a line per receiver group fitted, with an ETA.
     Returns the dictionary written to fit.json.
     """
     clock = time.perf_counter()
@@ -121,20 +129,25 @@ def fit_run(run_dir, *, model=None, velocity=None, window=None, smoothing=None, 
     ids, group_energy, members = env.group_average(energy, traces["receiver_group"])
     run, more = _prepare(run_dir, traces, summary, cfg, frequency)
     warnings += more
-    fitted = [_fit_group(run, int(gid), e_g, idx) for gid, e_g, idx in zip(ids, group_energy, members)]
-    groups = [entry for entry, _ in fitted]
-    for entry, idx in zip(groups, members):     # intervals that see the realisations (analysis.ensemble)
+    report = Progress(f"{name} ({run.primary})", progress, unit="receiver group")
+    fitted = []
+    for k, (gid, e_g, idx) in enumerate(zip(ids, group_energy, members)):
+        entry, fits = _fit_group(run, int(gid), e_g, idx)
+        # an interval that sees the realisations (analysis.ensemble)
         entry.update(ensemble.group_interval(entry, idx, traces.get("realisation"), _refit(run, energy, entry)))
+        fitted.append((entry, fits))
+        report(k + 1, len(ids), entry["name"])
+    groups = [entry for entry, _ in fitted]
     joint = _joint_fit(run, ids, group_energy, members) if len(ids) > 1 else None
     out = {**_summary(run, band, groups, joint, warnings), **ensemble.fit_extras(summary, groups)}
     if plot is not None:
         figure = FitFigure(run.t, frequency, cfg.smoothing, run.models, run.primary,
                            [(entry, e_g, fits) for (entry, fits), e_g in zip(fitted, group_energy)])
-        _draw(plot, run_dir / "fit.png", figure, out)
+        _draw(plot, run_dir / f"{name}.png", figure, out)
     out["wall_time"] = time.perf_counter() - clock
     out["made_from"] = {"traces.npz": digest(run_dir / "traces.npz")}   # the traces this fit belongs to
     out = json_safe(out)
-    save_json(run_dir / "fit.json", out)
+    save_json(run_dir / f"{name}.json", out)
     return out
 
 
@@ -223,8 +236,10 @@ def _prepare(run_dir, traces, summary, cfg, frequency):
     if "box" in models and kind in ("absorbing", "layer"):
         warnings.append("box model fitted to a run with absorbing boundaries")
     origin = np.array(box4[:2], float) if box_ok else np.zeros(2)
-    available, more = _velocities(summary)
+    available, more, kind = _velocities(summary)
     v_used, v_label, most = choose_velocity(cfg.velocity, available, where)
+    if v_label == "coherent":                 # fit.json says which coherent velocity: group or phase
+        v_label = f"coherent {kind}"
     t = np.asarray(traces["t"], float)
     run = _Run(dir=run_dir, scene=scene, cfg=cfg, t=t, dt=float(np.mean(np.diff(t))), frequency=frequency,
                distance=distance, receiver_xy=np.asarray(traces["receiver_grain_xy"], float) - origin,
@@ -251,7 +266,8 @@ def _get(d, *keys):
 
 
 def _velocities(summary):
-    """Available transport velocities: ({choice: m/s}, warnings). A speed more than 3 times off
+    """Available transport velocities: ({choice: m/s}, warnings, "group" or "phase": which coherent
+    velocity "coherent" is, None without one). A speed more than 3 times off
     Eq. 10's vP either way is reported and left out (a failed pick, not a speed)."""
     out, warn = {}, []
     for name, keys in (("eq10", ("theory", "vp_eq10")), ("group", ("theory", "vp_group_source_frequency")),
@@ -264,15 +280,17 @@ def _velocities(summary):
         out["coherent"] = v
         if why != "coherent":
             warn.append(f"the coherent velocity is the {why[len('coherent '):]}")
+        out["coherent_kind"] = "phase" if why != "coherent" else "group"
     elif not ensemble.is_perfect_lattice(_scene(summary)):
         warn.append(f"{why}: the fit uses the lattice's velocity, which a disordered packing need not share")
+    kind = out.pop("coherent_kind", None)
     ref = out.get("eq10")
     for name in [k for k in out if k != "eq10"]:
         if ref and not ref / 3 <= out[name] <= 3 * ref:
             warn.append(f"summary.json {name} velocity {out[name]:.4g} m/s is implausible next to Eq. 10's "
                         f"{ref:.4g} m/s; left out")
             del out[name]
-    return out, warn
+    return out, warn, kind
 
 
 # --------------------------------------------------------------------------------------------------

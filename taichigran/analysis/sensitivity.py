@@ -62,7 +62,7 @@ def _sensitivity(run, e_g, geo, win, f_main, dmax):
     tab_v = []
     for name, v in sorted(run.available.items(), key=lambda kv: kv[1]):
         w = cfg.window or run.default_window(dmax, v, smooth_s)
-        f, err = (f_main, None) if (name == run.velocity_label) else fit_one(run.t, e_g, model, v, geo, w,
+        f, err = (f_main, None) if (name == run.choice) else fit_one(run.t, e_g, model, v, geo, w,
                                                                                smooth_s, fa)
         tab_v.append(_row(f, err, velocity_source=name, velocity=v))
     if run.velocity_label in ("fit", "user"):

@@ -4,6 +4,9 @@
     scene = "porous.toml"              # the base scene: a path, or a bundled scene name
     out = "runs/sweep_porosity"        # default runs/<name> (relative to the working directory)
     fit = true                         # fit every point (taichigran.analysis.fit_run), default true
+    models = ["free", "lattice"]       # optional: fit every point with each model (the scene's [fit]
+                                       # options otherwise): the first into fit.json, each other into
+                                       # fit_<model>.json; the table has a row per model
     [grid]                             # TABLE.KEY = [values]; the cartesian product is run
     "packing.vacancy_fraction" = [0.0, 0.1]
     "source.frequency" = [200e3, 400e3]
@@ -22,10 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from taichigran.config import scene as scene_mod
+from taichigran.config.fit import MODELS
 from taichigran.config.validate import Table, read_toml, toml_value
 from taichigran.errors import UserError
 
-TOP_KEYS = ("name", "scene", "out", "fit", "grid", "set")
+TOP_KEYS = ("name", "scene", "out", "fit", "models", "grid", "set")
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,15 @@ class Sweep:
     fit: bool
     grid: tuple                   # ((key, (values...)), ...) in file order
     fixed: dict                   # key -> value
+    models: tuple = ()            # [fit] models to fit each point with (config.fit.MODELS); () the scene's
+
+    def fit_files(self) -> dict:
+        """{file stem: model or None (the scene's [fit] model)} of the fits each point gets."""
+        if not self.fit:
+            return {}
+        if not self.models:
+            return {"fit": None}
+        return {("fit" if k == 0 else f"fit_{m}"): m for k, m in enumerate(self.models)}
 
     def points(self) -> list[dict]:
         """The grid points in order: a dict key -> value each."""
@@ -62,11 +75,30 @@ def load(path) -> Sweep:
     scene_path = str(local if local.is_file() else scene_mod.resolve(scene))
     out = top.string("out", str(Path("runs") / name), what="a folder name")
     fit = top.boolean("fit", True)
+    models = _models(top)
     grid, fixed = _grid(top)
     sweep = Sweep(name=name, path=where, scene=scene_path, out=Path(out), fit=fit,
-                  grid=tuple((k, tuple(v)) for k, v in grid.items()), fixed=fixed)
+                  grid=tuple((k, tuple(v)) for k, v in grid.items()), fixed=fixed, models=models)
     _check_scenes(sweep)
     return sweep
+
+
+def _models(top: Table) -> tuple:
+    """The `models` list: fit models (config.fit.MODELS), each once; () where absent."""
+    raw = top.raw.get("models")
+    if raw is None:
+        return ()
+    allowed = ", ".join(f'"{m}"' for m in MODELS)
+    if not isinstance(raw, list) or not raw or not all(isinstance(m, str) for m in raw):
+        top.fail("models", f"must be a non-empty list of fit models, each one of {allowed}")
+    for m in raw:
+        if m not in MODELS:
+            top.fail("models", f"{m!r} is not a fit model; allowed: {allowed}")
+    if len(set(raw)) != len(raw):
+        top.fail("models", "repeated models")
+    if not top.raw.get("fit", True):
+        top.fail("models", "given with fit = false; drop one")
+    return tuple(raw)
 
 
 def _grid(top: Table) -> tuple[dict, dict]:

@@ -27,8 +27,8 @@ TRACE_KEYS = ("t", "velocity", "receiver_grain_xy", "receiver_group", "receiver_
 ENERGY_KEYS = ("t", "kinetic", "potential", "source_work", "absorbed")
 ARRAY_FILES = {"traces.npz": TRACE_KEYS, "energy.npz": ENERGY_KEYS, "frames.npz": FRAME_KEYS}
 # what a run folder may hold (README, "Run folder"); ".*": temporary files of atomic writes
-RUN_FILES = ("traces.npz", "energy.npz", "frames.npz", "summary.json", "fit.json", "fit.png", "pictures.json",
-             "snapshot_*.png", "movie_*", "viewer.html", "wavefield.pvd", "vtk", "packing.png", ".*")
+RUN_FILES = ("traces.npz", "energy.npz", "frames.npz", "summary.json", "fit.json", "fit.png", "fit_*.json",
+             "fit_*.png", "pictures.json", "snapshot_*.png", "movie_*", "viewer.html", "wavefield.pvd", "vtk", "packing.png", ".*")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -218,9 +218,15 @@ def load_summary(run_dir) -> dict:
     return _load_json(Path(run_dir) / "summary.json")
 
 
-def load_fit(run_dir) -> dict:
-    """fit.json of ``run_dir`` as written by ``taichigran.analysis.fit_run.fit_run``."""
-    return _load_json(Path(run_dir) / "fit.json")
+def load_fit(run_dir, name: str = "fit") -> dict:
+    """fit.json (or <name>.json) of ``run_dir`` as written by ``taichigran.analysis.fit_run.fit_run``."""
+    return _load_json(Path(run_dir) / f"{name}.json")
+
+
+def fit_names(run_dir) -> list:
+    """The fits a run folder holds: "fit" (fit.json), then each fit_<model> in name order."""
+    run = Path(run_dir)
+    return [p.stem for p in [run / "fit.json", *sorted(run.glob("fit_*.json"))] if p.is_file()]
 
 
 def _load_json(path: Path) -> dict:

@@ -86,7 +86,7 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
         sim = simulate(scene, progress=progress, threads=threads, show=show, frames_to=staging.dir,
                        checkpoints=ckpt)
         ckpt.close(sim.summary)
-        write_run(staging.dir, scene, sim)
+        write_run(staging.dir, scene, sim, say=Progress(scene.name, progress).say)
     except BaseException as err:
         ckpt.abandon(err)
         raise
@@ -95,14 +95,17 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
     return sim.summary
 
 
-def write_run(folder: Path, scene, sim: Simulation) -> None:
+def write_run(folder: Path, scene, sim: Simulation, say=lambda text: None) -> None:
     """The run's own files: the arrays (write_run_folder), the coherent field measured from the traces
-    (analysis.ensemble) and summary.json."""
+    (analysis.ensemble) and summary.json; `say(text)` before each of the two."""
     summary, wall = sim.summary, sim.summary["wall_time"]
+    say("writing the run folder")
     t0 = time.perf_counter()
     write_run_folder(folder, scene, sim.packing, sim.model, sim.result)
     wall["write"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    if scene.receivers:
+        say(f"the coherent field of {scene.run.realisations} realisation(s) (analysis.ensemble)")
     summary["coherent"] = (measure_run(load_traces(folder), summary["scene"], summary["theory"], summary["box"])
                            if scene.receivers else None)          # no receivers, no traces to measure
     wall["coherent"] = time.perf_counter() - t0
@@ -115,7 +118,7 @@ def derive(out: Path, scene, summary: dict, *, fit: bool, render: bool, progress
     wall = summary["wall_time"]
     if fit and scene.fit is not None:
         t0 = time.perf_counter()
-        fit_run(out, config=scene.fit, plot=plot_fit)
+        fit_run(out, config=scene.fit, plot=plot_fit, progress=progress)
         wall["fit"] = time.perf_counter() - t0
     if render and not (out / "frames.npz").is_file():
         if progress:

@@ -1,6 +1,7 @@
 """`python -m taichigran sweep SWEEP.toml`: a parameter grid over scene keys, each point a run folder,
 collected into one table (CSV and JSON) and charts of the fitted mean free path against porosity and
-coordination number, one series per source frequency.
+coordination number, one series per source frequency; where the grid leaves the packing alone (a sweep
+over frequency, say), the map of l against distance, frequency and fit model instead.
 
 The sweep file (its keys, and how it is checked) is described in ``taichigran.config.sweep``. Points
 live in ``OUT/points/NNN_key=value_.../`` (a run folder each, plus ``packing.json``: the packing
@@ -35,6 +36,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from taichigran.analysis.fit_run import fit_run
+from taichigran.analysis.mfp_map import format_map, format_spreads, map_rows
 from taichigran.config import scene as scene_mod
 from taichigran.config.sweep import Sweep, load
 from taichigran.errors import UserError
@@ -47,6 +49,7 @@ from taichigran.pipeline.run_scene import run_scene
 from taichigran.pipeline.sweep_table import TABLE_UNITS, collect, format_table, read_json
 from taichigran.version import __version__
 from taichigran.viz.fit_plot import plot_fit
+from taichigran.viz.map_plot import plot_map
 from taichigran.viz.sweep_chart import sweep_chart
 
 RECORD = "point.json"       # written last: the point finished, for the key it holds
@@ -70,13 +73,18 @@ def scene_key(scene) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _missing_fits(task: dict) -> dict:
+    """{file stem: model} of the point's fits not written yet (task["fit"]: Sweep.fit_files)."""
+    return {stem: m for stem, m in task["fit"].items() if not (Path(task["out"]) / f"{stem}.json").is_file()}
+
+
 def point_state(task: dict) -> str:
     """finished; fit (run for this key, not fitted yet); changed (finished for another key, or from
     before point records: runs again); new (nothing, or a run cut short: runs)."""
     out = Path(task["out"])
     record = read_json(out / RECORD) or {}
     if record.get("key") == task["key"] and (out / "summary.json").is_file():
-        return "fit" if task["fit"] and not (out / "fit.json").is_file() else "finished"
+        return "fit" if _missing_fits(task) else "finished"
     return "changed" if record or (out / "summary.json").is_file() else "new"
 
 
@@ -130,8 +138,8 @@ def _point(task: dict) -> dict:
         save_json(out / "packing.json", packing_task(task))
         save_json(out / RECORD, {"key": task["key"], "version": __version__, "point": task["point"]})
         status = "ran"
-    if task["fit"] and not (out / "fit.json").is_file():
-        fit_run(out, plot=plot_fit)
+    for stem, model in _missing_fits(task).items():     # the scene's [fit], or each of the sweep's models
+        fit_run(out, plot=plot_fit, name=stem, model=model)
         status = "ran" if status == "ran" else "fitted"
     return {"label": task["label"], "status": status, "wall_time": time.perf_counter() - t0}
 
@@ -186,7 +194,7 @@ def _run(sweep: Sweep, workers, client, progress, cluster: str) -> dict:
         notes.append("interrupted: the points not finished run when the sweep is run again")
     finished = {t["label"] for t in tasks if point_state(t) == "finished"}
     table = collect([k for k, _ in sweep.grid], tasks, finished, actions)
-    chart = _write_results(sweep, table, notes, rerun)
+    chart = _write_results(sweep, table, notes, rerun, [t["out"] for t in tasks if t["label"] in finished])
     kept = sum(a == "kept" for a in actions.values())
     if interrupted:
         _say(progress, f"{sweep.name}: interrupted; {kept + ran} of {len(tasks)} points finished and kept, "
@@ -245,7 +253,7 @@ def point_tasks(sweep: Sweep, threads: int | None) -> list[dict]:
         scene = scene_mod.load(sweep.scene, overrides)
         tasks.append({"label": label, "index": k, "point": point, "scene": sweep.scene, "overrides": overrides,
                       "key": scene_key(scene), "frequency": scene.source.frequency,
-                      "out": str((sweep.out / "points" / label).resolve()), "fit": sweep.fit,
+                      "out": str((sweep.out / "points" / label).resolve()), "fit": sweep.fit_files(),
                       "threads": threads})
     return tasks
 
@@ -269,16 +277,27 @@ def _write_plan(sweep: Sweep, tasks: list) -> None:
     save_json(sweep.out / "sweep.json", {
         "name": sweep.name, "sweep_file": sweep.path, "scene": sweep.scene,
         "grid": {k: list(v) for k, v in sweep.grid}, "set": sweep.fixed, "fit": sweep.fit,
+        "models": list(sweep.models),
         "points": [{"label": t["label"], "key": t["key"], **t["point"]} for t in tasks]})
 
 
-def _write_results(sweep: Sweep, table: dict, notes: list, rerun: list) -> Path | None:
-    """OUT/table.json, OUT/table.csv and (when a point has a mean free path) OUT/sweep.png; a chart of
-    an earlier run is removed when there is nothing to chart now."""
+def _write_results(sweep: Sweep, table: dict, notes: list, rerun: list, finished: list) -> Path | None:
+    """OUT/table.json, OUT/table.csv and (when a point has a mean free path) the chart: OUT/sweep.png
+    against porosity where the grid varies the packing, else the map of l against distance, frequency
+    and model (OUT/map.png, and its tables OUT/map.md) of the `finished` run folders; a chart of an
+    earlier run is removed when there is nothing to chart now."""
     save_json(sweep.out / "table.json", {"name": sweep.name, "columns": table["columns"], "rows": table["rows"],
                                          "rerun": rerun, "notes": notes, "units": TABLE_UNITS})
     save_text(sweep.out / "table.csv", table["csv"])
-    if any(r.get("mean_free_path") is not None for r in table["rows"]):
+    rows = map_rows(finished) if not any(k.startswith("packing.") for k, _ in sweep.grid) else None
+    if rows is not None and any(r["l"] is not None for r in rows):
+        save_text(sweep.out / "map.md", f"# {sweep.name}: l against distance, frequency and model (SI: m, Hz, "
+                                        f"m/s)\n\n{format_map(rows)}\n\n{format_spreads(rows)}\n")
+        plot_map(sweep.out / "map.png", rows, title=sweep.name)
+        return sweep.out / "map.png"
+    for name in ("map.png", "map.md"):
+        (sweep.out / name).unlink(missing_ok=True)
+    if rows is None and any(r.get("mean_free_path") is not None for r in table["rows"]):
         return sweep_chart(sweep, table["rows"], sweep.out / "sweep.png")
     (sweep.out / "sweep.png").unlink(missing_ok=True)
     return None
@@ -350,5 +369,5 @@ def sweep_file(path, *, out=None, workers=None, scheduler=None, progress=True) -
             + f"{sweep.name}: {result['ran']} points run{rerun}, {result['skipped']} kept, "
             f"{len(result['failed'])} failed, "
             f"{result['wall_time']:.1f} s; wrote {sweep.out}/table.csv, table.json"
-            + (", sweep.png" if (sweep.out / "sweep.png").is_file() else ""))
+            + "".join(f", {n}" for n in ("sweep.png", "map.png", "map.md") if (sweep.out / n).is_file()))
     return result, text

@@ -1,5 +1,5 @@
 """The table of a sweep (``OUT/table.csv`` and ``OUT/table.json``): one row per point and receiver
-group, plus the joint fit of all groups; porosity and coordination averaged over the realisations
+group (and fit model, where the sweep names several), plus the joint fit of all groups; porosity and coordination averaged over the realisations
 (``packing.json``); l with its interval, the transport velocity v the fit used (and where it came from) and v l, which a
 diffusive envelope constrains better than l alone; and what the sweep did with the point.
 """
@@ -17,7 +17,7 @@ TABLE_UNITS = ("SI: m, Hz, m/s; mean_free_path l, l_low, l_high (interval) in m;
 
 
 def collect(grid_keys, tasks: list, finished, actions: dict | None = None) -> dict:
-    """One row per point and fitted group (and the joint fit). finished: the labels of the points
+    """One row per point, fit (task["fit"]: {file stem: model}) and fitted group (and the joint fit). finished: the labels of the points
     finished (only their files are read: a point not finished has no l); actions: what this sweep did
     with each point, the column ``action``."""
     rows = []
@@ -28,10 +28,13 @@ def collect(grid_keys, tasks: list, finished, actions: dict | None = None) -> di
                 **_packing_columns((read_json(folder / "packing.json") if status == "done" else None) or {})}
         if "source.frequency" not in base:
             base["frequency"] = t["frequency"]
-        for e in _fit_entries(read_json(folder / "fit.json") if status == "done" else None):
-            v, l = e.get("velocity"), e.get("mean_free_path")
-            e["v_times_l"] = v * l if v is not None and l is not None else None     # m^2/s
-            rows.append({**base, **e, "status": status, "action": (actions or {}).get(t["label"])})
+        for stem in t["fit"] or {"fit": None}:
+            fit = read_json(folder / f"{stem}.json") if status == "done" else None
+            model = {"model": (fit or {}).get("primary_model", t["fit"].get(stem))} if len(t["fit"]) > 1 else {}
+            for e in _fit_entries(fit):
+                v, l = e.get("velocity"), e.get("mean_free_path")
+                e["v_times_l"] = v * l if v is not None and l is not None else None     # m^2/s
+                rows.append({**base, **model, **e, "status": status, "action": (actions or {}).get(t["label"])})
     columns = list(dict.fromkeys(k for r in rows for k in r))
     return {"rows": rows, "columns": columns, "csv": _csv_text(rows, columns)}
 
