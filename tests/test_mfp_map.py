@@ -38,7 +38,8 @@ def test_rows_table_and_figure(tmp_path):
     assert math.isclose(mfp_map.spread(rows, 400e3, "lattice"), 1.3)
     assert math.isclose(mfp_map.spread(rows, 400e3, "lattice", mfp_map.PROTOCOL_DISTANCES), 2.6 / 2.4)
     table = mfp_map.format_map(rows)
-    assert "| 150 | free | 7.0 | 958 coherent group | 1.00 | 0.90-1.10 | 0.80-1.25 | 0.020 | 6.00 (3.00-12.00) |" in table
+    assert ("| 150 | free | 7.0 | 958 coherent group | 1.00 | 0.90-1.10 | 0.80-1.25 | 0.020 | 6.00 (3.00-12.00) |"
+            in table)
     assert "no finite value (1.00-inf)" in table
     assert "| 400 | lattice | 1.30 | 1.08 |" in mfp_map.format_spreads(rows)
     plot_map(tmp_path / "map.png", rows)

@@ -28,7 +28,8 @@ ENERGY_KEYS = ("t", "kinetic", "potential", "source_work", "absorbed")
 ARRAY_FILES = {"traces.npz": TRACE_KEYS, "energy.npz": ENERGY_KEYS, "frames.npz": FRAME_KEYS}
 # what a run folder may hold (README, "Run folder"); ".*": temporary files of atomic writes
 RUN_FILES = ("traces.npz", "energy.npz", "frames.npz", "summary.json", "fit.json", "fit.png", "fit_*.json",
-             "fit_*.png", "pictures.json", "snapshot_*.png", "movie_*", "viewer.html", "wavefield.pvd", "vtk", "packing.png", ".*")
+             "fit_*.png", "pictures.json", "snapshot_*.png", "movie_*", "viewer.html", "wavefield.pvd", "vtk",
+             "packing.png", ".*")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """The table of a sweep (``OUT/table.csv`` and ``OUT/table.json``): one row per point and receiver
-group (and fit model, where the sweep names several), plus the joint fit of all groups; porosity and coordination averaged over the realisations
-(``packing.json``); l with its interval, the transport velocity v the fit used (and where it came from) and v l, which a
-diffusive envelope constrains better than l alone; and what the sweep did with the point.
+group (and fit model, where the sweep names several), plus the joint fit of all groups; porosity and
+coordination averaged over the realisations (``packing.json``); l with its interval, the transport
+velocity v the fit used (and where it came from) and v l, which a diffusive envelope constrains better
+than l alone; and what the sweep did with the point.
 """
 from __future__ import annotations
 
@@ -17,9 +18,9 @@ TABLE_UNITS = ("SI: m, Hz, m/s; mean_free_path l, l_low, l_high (interval) in m;
 
 
 def collect(grid_keys, tasks: list, finished, actions: dict | None = None) -> dict:
-    """One row per point, fit (task["fit"]: {file stem: model}) and fitted group (and the joint fit). finished: the labels of the points
-    finished (only their files are read: a point not finished has no l); actions: what this sweep did
-    with each point, the column ``action``."""
+    """One row per point, fit (task["fit"]: {file stem: model}) and fitted group (and the joint fit).
+    finished: the labels of the points finished (only their files are read: a point not finished has
+    no l); actions: what this sweep did with each point, the column ``action``."""
     rows = []
     for t in tasks:
         folder = Path(t["out"])
