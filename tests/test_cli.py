@@ -15,7 +15,8 @@ from taichigran.config import sweep as sweep_mod
 # Every bundled scene with the README's command (pictures and fit included), shortened for CI: 10 us
 # instead of 100, and the 64-realisation ensembles as 2 realisations (building 64 packings is 25-45 s).
 SHORT = {"paper_absorbing_64.toml": ["--set", "run.realisations=2"],
-         "paper_map.toml": ["--set", "run.realisations=2"]}
+         "paper_map.toml": ["--set", "run.realisations=2"],
+         "glass_random_pressure_mfp.toml": ["--set", "run.realisations=1"]}
 SCENES = [name for name in scene_mod.bundled_scenes() if not name.startswith("sweep_")]
 
 

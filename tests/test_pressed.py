@@ -128,6 +128,9 @@ def test_random_hertz_scene_runs_and_conserves_energy(built, monkeypatch):
     energy = sim.summary["energy"]
     assert energy["source_work"] > 0 and abs(energy["balance_error_relative"]) < 1e-12
     assert sim.model.per_contact
+    c = sim.summary["compression"]                 # summary.json records what the walls carry
+    assert c["pressure_target"] == 1e6 and abs(c["pressure"][0] / 1e6 - 1) < 1e-3
+    assert len(c["pressure"]) == scene.run.realisations and c["residual_force_relative"][0] < 1e-3
 
 
 def test_disordered_hertz_scene_errors():
@@ -136,3 +139,19 @@ def test_disordered_hertz_scene_errors():
         make_scene(material=GLASS, packing={**RANDOM, "vacancy_fraction": 0.1})
     with pytest.raises(UserError, match=r'\[boundary\] kind: must be "rigid" with contact_law = "hertz"'):
         make_scene(material=GLASS, packing=RANDOM, boundary={"kind": "absorbing"})
+
+
+def test_the_memory_estimate_counts_the_per_contact_springs(built):
+    """footprint's model bytes a grain against the built model's arrays (the springs per slot and per
+    contact, the walls per edge): within 0.8-1.5 x, where leaving the springs out gives 0.7 x."""
+    from taichigran.simulation import footprint
+
+    scene, model, _, _ = built
+
+    def nbytes(obj):
+        return sum(v.nbytes if isinstance(v, np.ndarray) else nbytes(v) if dataclasses.is_dataclass(v) else 0
+                   for v in (getattr(obj, f.name) for f in dataclasses.fields(obj)))
+
+    est = footprint.estimate(scene)
+    ratio = (est.memory["model"] / est.grains) / (nbytes(model) / model.n)
+    assert 0.8 <= ratio <= 1.5, ratio

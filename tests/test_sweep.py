@@ -224,3 +224,28 @@ def test_a_sweep_with_several_models_fits_each_and_draws_the_map(tmp_path):
     again = sweep_mod.run_sweep(path, workers=0, progress=False)
     assert _results(again)[1][victim.name] == "fitted" and again["ran"] == 1
     assert _results(again)[0] == _results(first)[0]
+
+
+def test_the_chart_of_a_pressure_sweep_has_a_pressure_panel(tmp_path, monkeypatch):
+    """A grid over packing.pressure: the chart has a panel against the pressure (log axis) beside
+    porosity and coordination, a series per frequency and fit model."""
+    import matplotlib.pyplot as plt
+
+    from taichigran.config.sweep import Sweep
+    from taichigran.viz import sweep_chart
+
+    sweep = Sweep(name="p", path="p.toml", scene="s.toml", out=tmp_path, fit=True,
+                  grid=(("packing.pressure", (1e5, 1e6, 1e7)),), fixed={}, models=("box", "elastic"))
+    rows = [{"packing.pressure": p, "porosity": 0.2 - 0.01 * k, "mean_coordination": 3.9 + 0.1 * k,
+             "frequency": 400e3, "group": "joint", "model": m, "mean_free_path": l * 1e-3,
+             "l_low": 0.8 * l * 1e-3, "l_high": 1.2 * l * 1e-3, "flags": ""}
+            for k, p in enumerate((1e5, 1e6, 1e7)) for m, l in (("box", 0.4 + 0.1 * k), ("elastic", 0.9))]
+    drawn, real = [], sweep_chart.save_figure
+    monkeypatch.setattr(sweep_chart, "save_figure",
+                        lambda fig, path, dpi: (drawn.append(fig), real(fig, path, dpi=dpi)))
+    sweep_chart.sweep_chart(sweep, rows, tmp_path / "sweep.png")
+    axes = drawn[0].axes
+    assert [a.get_xlabel() for a in axes] == ["confining pressure (Pa)", "porosity", "mean coordination number z"]
+    assert axes[0].get_xscale() == "log" and len(axes[-1].get_legend().get_texts()) == 2
+    assert (tmp_path / "sweep.png").stat().st_size > 10_000
+    plt.close("all")

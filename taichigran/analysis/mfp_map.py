@@ -2,7 +2,7 @@
 the coherent field's extinction length beside it.
 
 Input: finished run folders of `scenes/paper_map.toml` (one per source frequency: the points of
-`scenes/paper_map_sweep.toml`), each with its fits (``fit.json`` and ``fit_<model>.json``: every ring
+`scenes/sweep_paper_map.toml`), each with its fits (``fit.json`` and ``fit_<model>.json``: every ring
 fitted by one model) and ``summary.json`` (its "coherent" entry). `map_rows` collects one row per ring
 and model: frequency (Hz), model, distance (m), l with its intervals (m), the misfit, the velocity used
 (m/s) and where it came from, and the coherent P wave's l_ext with its interval (m, one value per

@@ -35,6 +35,7 @@ def summarise(scene, packing, model, solver, result, dt, dt_crit, steps) -> dict
         "grains": model.n, "contacts": model.n_contacts, "realisations": scene.run.realisations,
         "mean_coordination": float(2 * model.n_contacts / model.n),
         "packing": _packing_statistics(model, mat.normal_stiffness),
+        "compression": _compression(model),
         "grain_mass": m0,
         "box": list(packing.box),
         "boundary_grains": int(np.count_nonzero(model.boundary)),
@@ -158,6 +159,18 @@ def _boundary_text(scene, model) -> str:
                 f"(d/L)^{b.layer_power:g}, then dashpots c = "
                 f"{model.dashpot_coefficient:.4g} kg/s = sqrt(Kn m) on its outermost grains")
     return "no wall, no dashpot"
+
+
+def _compression(model) -> dict | None:
+    """What the walls carry in each realisation of a compressed (hertz) packing: the pressure asked
+    for and reached (Pa), the residual force (of the mean contact force), the strain; None otherwise."""
+    c = model.compression
+    if not c:
+        return None
+    return {"pressure_target": c[0]["pressure_target"], "pressure": [x["pressure"] for x in c],
+            "residual_force_relative": [x["residual_force_relative"] for x in c],
+            "strain": [x["strain"] for x in c],
+            "grains_without_contact_removed": [x["grains_without_contact_removed"] for x in c]}
 
 
 def _packing_statistics(model, normal_stiffness) -> dict:

@@ -42,6 +42,7 @@ from taichigran.config.sweep import Sweep, load
 from taichigran.errors import UserError
 from taichigran.geometry import disorder
 from taichigran.geometry.build import build_packing
+from taichigran.geometry.pressed import pressed
 from taichigran.io.atomic import save_json, save_text
 from taichigran.io.paths import check_folder
 from taichigran.pipeline.pool import WorkerPool
@@ -93,14 +94,17 @@ def point_state(task: dict) -> str:
 
 
 def packing_task(task: dict) -> dict:
-    """Build (and cache) the packings of one point: every realisation; returns their statistics."""
+    """Build (and cache) the packings of one point: every realisation (compressed to the pressure where
+    the scene's contacts are hertz, geometry.pressed); returns their statistics."""
 
     scene = scene_mod.load(task["scene"], task["overrides"])
-    stats = []
+    mat, stats = scene.material, []
     for r in range(scene.run.realisations):
         p = replace(scene.packing, seed=scene.packing.seed + r)
-        packing = build_packing(p, scene.material.diameter)
-        stats.append(disorder.statistics(packing, scene.material.normal_stiffness))
+        packing = build_packing(p, mat.diameter)
+        if mat.contact_law == "hertz" and p.kind != "hexagonal":
+            packing = pressed(packing, mat, p.pressure)
+        stats.append(disorder.statistics(packing, mat.normal_stiffness))
     return {"realisations": stats}
 
 

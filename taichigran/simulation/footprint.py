@@ -9,15 +9,19 @@ grain, or [run] time_step. Memory, bytes per grain (S contact slots, z = contact
 lattice; r = 4 or 8 bytes a real in the run's precision), as measured and modelled:
     model     153 + 40 S                NumPy: mass, inertia, radius; neighbour, normal, overlap per slot;
                                         the boundary arrays; the packing and its contacts
+              + 24 S + 24 z + 64        compressed hertz packings: the springs k_n, k_t, k_g per slot and
+                                        per contact, the wall stiffness and overlap per edge
     set-up    the larger of 120 z       the contact table while it is built (both sides of every contact)
               and 850 z r_k             omega_max by ARPACK (the sparse matrix, up to spectrum.EXACT_UP_TO;
                                         r_k = 2.25 with tangential springs), else 120 (Lanczos fields)
-    state     4 S + r (7 + ...)         the Taichi fields of the time step (fields.ModelFields, state.State)
+    state     4 S + r (7 + ...)         the Taichi fields of the time step (fields.ModelFields, state.State;
+                                        + 3 r S for the per-slot springs of a compressed hertz packing)
     traces    3 x 2 r x steps per receiver (the field, and its copies when written), and 32 x steps
               for the energy series (state.Record.series: room for a sample every step)
     frames    6 r + 16 per grain: the one frame in memory (frames stream to disk, io.frames)
-plus BASE for the interpreter, NumPy, SciPy and Taichi. The peak is BASE + model + the larger of the set-up
-and the run (state, traces, a frame). Disk: frames.npz 16 bytes a grain and frame (float32 velocity and
+plus BASE for the interpreter, NumPy, SciPy and Taichi (not counted: the compression's Newton solves of
+a hertz packing, which run once and are cached, geometry.pressed). The peak is BASE + model + the larger
+of the set-up and the run (state, traces, a frame). Disk: frames.npz 16 bytes a grain and frame (float32 velocity and
 displacement; 24 while the spool is copied in), traces.npz 16 bytes a receiver and step.
 A run that would not fit in the free memory or disk is refused with one line naming the keys to change.
 """
@@ -37,6 +41,7 @@ from taichigran.simulation.spectrum import EXACT_PER_REALISATION, EXACT_UP_TO
 
 BASE = 220e6                   # bytes: the interpreter with NumPy, SciPy and Taichi (measured: 199-218 MB)
 RANDOM_SLOTS, RANDOM_CONTACTS = 7, 2.2      # contact slots and contacts a grain of a random packing
+PRESSED = 64                   # bytes a grain: a compressed packing's wall stiffness and overlap per edge
 GB = 1e9
 
 
@@ -76,10 +81,13 @@ def estimate(scene) -> Footprint:
     exact = n0 <= EXACT_PER_REALISATION and n <= EXACT_UP_TO
     rotation = scene.material.shear_stiffness > 0
     spectrum = contacts * 850 * (2.25 if rotation else 1.0) if exact else 120.0
-    merge = (153 + 40 * slots) if scene.run.realisations > 1 else 0      # the realisations, then merged
-    memory = {"model": n * (153 + 40 * slots), "setup": n * (max(120 * contacts, spectrum) + merge),
+    per_contact = scene.material.contact_law == "hertz" and scene.packing.kind != "hexagonal"
+    model = 153 + 40 * slots + ((24 * slots + 24 * contacts + PRESSED) if per_contact else 0)
+    merge = model if scene.run.realisations > 1 else 0      # the realisations, then merged
+    memory = {"model": n * model, "setup": n * (max(120 * contacts, spectrum) + merge),
               "state": n * (4 * slots + r * (7 + (2 * slots if slots != 6 else 0) + (6 if rotation else 0)
-                                             + (4 if scene.boundary.kind != "free" else 0))),
+                                             + (4 if scene.boundary.kind != "free" else 0)
+                                             + (3 * slots if per_contact else 0))),
               "traces": 3 * 2 * r * steps * max(receivers, 1) + 32 * steps,
               "frame": n * (6 * r + 16) if frames else 0.0}
     disk = {"frames.npz": 24.0 * n0 * frames, "traces.npz": 16.0 * steps * max(receivers, 1)}

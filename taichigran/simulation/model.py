@@ -60,6 +60,7 @@ class Model:
     k_g: float = 0.0                    # N/m, prestress stiffness -f0 / L of every contact (hertz)
     contact_k: np.ndarray = None        # [M, 3] N/m, per-contact k_n, k_t, k_g (compressed hertz packings)
     slot_k: np.ndarray = None           # [N, S, 3] N/m, the same per slot (0 in empty slots)
+    compression: list = None            # per realisation: how its packing was compressed (geometry.pressed)
 
     def __post_init__(self):
         if self.wall_edge_k is None:
@@ -178,7 +179,8 @@ def merge(models: list) -> Model:
                  source_ids=np.array([m.source_id + o for m, o in zip(models, offsets)], np.int64),
                  realisation=np.concatenate([np.full(m.n, r) for r, m in enumerate(models)]),
                  grains_per_realisation=first.n, lattice=all(m.lattice for m in models),
-                 offsets=np.array(shifts))
+                 offsets=np.array(shifts),
+                 compression=[c for m in models for c in m.compression] if first.compression else None)
 
 
 def _outermost(packing: Packing, edge: int) -> np.ndarray:
@@ -233,7 +235,8 @@ def build_model(scene, packing: Packing) -> Model:
                  wall_k=wall_edge_k[:, :2] + wall_edge_k[:, 2:], damping=damping,
                  boundary=boundary, contact_law=mat.contact_law, source_id=source_id,
                  receiver_ids=receiver_ids, dashpot_coefficient=c_n, lattice=lattice, wall_edge_k=wall_edge_k,
-                 wall_overlap=wall_overlap, **springs)
+                 wall_overlap=wall_overlap, compression=[packing.info] if isinstance(packing, PressedPacking)
+                 else None, **springs)
 
 
 def _per_contact(packing: PressedPacking, neighbour: np.ndarray):

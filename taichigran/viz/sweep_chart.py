@@ -1,6 +1,7 @@
 """The chart of a sweep (``OUT/sweep.png``): the fitted scattering mean free path l (mm, log axis, with
 its interval from the misfit profile) against porosity and against the mean coordination number z, one
-series per source frequency (and per other non-packing grid key). The joint fit of all receiver groups
+series per source frequency (and per fit model and other non-packing grid key); a grid over the confining
+pressure gets a panel against it too. The joint fit of all receiver groups
 is drawn where the table has one, else each group. Points whose interval is open or wider than x10 are
 drawn as open markers, their bars cut at 10 l.
 
@@ -17,6 +18,8 @@ from taichigran.config.sweep import Sweep
 from taichigran.io.atomic import save_figure
 
 AXES = ("porosity", "mean_coordination")
+XLABELS = {"porosity": "porosity", "mean_coordination": "mean coordination number z"}
+OWN_AXES = {"packing.pressure": "confining pressure (Pa)"}   # grid keys drawn on an axis of their own
 NOTE = "open markers: interval open or wider than x10 (shown to 10 l)"
 
 
@@ -29,16 +32,20 @@ def sweep_chart(sweep: Sweep, rows: list, path: Path) -> Path:
 
     joint = any(r["group"] == "joint" for r in rows)
     other = [k for k, _ in sweep.grid if k not in ("source.frequency",) and k.split(".")[0] != "packing"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained", sharey=True)
+    own = [k for k, values in sweep.grid if k in OWN_AXES]        # e.g. the pressure: a panel of its own
+    xkeys = own + list(AXES)
+    fig, axes = plt.subplots(1, len(xkeys), figsize=(5.5 * len(xkeys), 4.2), layout="constrained", sharey=True)
     series = _series(rows, joint, other)
     any_loose = False
     for (key, rs), colour in zip(sorted(series.items(), key=lambda kv: str(kv[0])),
                                  plt.cm.tab10(np.arange(len(series)) % 10)):
         label = _label(key, joint, other)
-        for ax, xkey in zip(axes, AXES):
+        for ax, xkey in zip(axes, xkeys):
             any_loose |= _draw(ax, rs, xkey, colour, label)
-    axes[0].set_xlabel("porosity")
-    axes[1].set_xlabel("mean coordination number z")
+    for ax, xkey in zip(axes, xkeys):
+        ax.set_xlabel(XLABELS.get(xkey, OWN_AXES.get(xkey)))
+        if xkey in OWN_AXES:
+            ax.set_xscale("log")
     axes[0].set_ylabel("scattering mean free path l (mm)")
     for ax in axes:
         ax.grid(alpha=0.3, which="both")
@@ -47,7 +54,7 @@ def sweep_chart(sweep: Sweep, rows: list, path: Path) -> Path:
         ax.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
     if any_loose:
         axes[1].text(0.02, 0.02, NOTE, transform=axes[1].transAxes, fontsize=7, color="0.3")
-    axes[0].legend(fontsize=8)
+    axes[-1].legend(fontsize=8)
     fig.suptitle(f"{sweep.name}: RTE mean free path" + (" (joint fit of all receiver groups)" if joint
                                                          else "") + ", bars: interval from the misfit profile",
                  fontsize=10)
@@ -57,20 +64,20 @@ def sweep_chart(sweep: Sweep, rows: list, path: Path) -> Path:
 
 
 def _series(rows, joint: bool, other: list) -> dict:
-    """Rows with a porosity, grouped by (frequency, [group,] other grid values)."""
+    """Rows with a porosity, grouped by (frequency, [group,] [fit model,] other grid values)."""
     use = [r for r in rows if (r["group"] == "joint") == joint and r.get("porosity") is not None]
     series = {}
     for r in use:
         key = ((r.get("source.frequency", r.get("frequency")),) + (() if joint else (r["group"],))
-               + tuple(r.get(k) for k in other))
+               + ((r["model"],) if "model" in r else ()) + tuple(r.get(k) for k in other))
         series.setdefault(key, []).append(r)
     return series
 
 
 def _label(key, joint: bool, other: list) -> str:
     label = f"{key[0] / 1e3:g} kHz" if key[0] else "?"
-    if not joint:
-        label += f", {key[1]}"
+    for part in key[1:len(key) - len(other)]:      # the group, the fit model
+        label += f", {part}"
     return label + "".join(f", {k.split('.')[1]} {v}" for k, v in zip(other, key[-len(other):] if other else ()))
 
 
