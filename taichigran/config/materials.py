@@ -64,7 +64,10 @@ def parse(raw: dict, where: str, cls, laws: tuple):
     number.update({k: t.number(k, getattr(d, k), nonnegative=True)
                    for k in ("shear_stiffness", "initial_overlap", "friction")})
     ratio = t.number("poisson_ratio", d.poisson_ratio, nonnegative=True, maximum=0.5)
-    material = cls(**number, poisson_ratio=ratio, contact_law=law, preset=preset)
+    nonlinear = t.boolean("nonlinear", d.nonlinear)
+    if nonlinear and law != "hertz":
+        t.fail("nonlinear", 'applies to contact_law = "hertz" (the Hertz law itself in the time loop)')
+    material = cls(**number, poisson_ratio=ratio, contact_law=law, preset=preset, nonlinear=nonlinear)
     if material.initial_overlap >= 0.1 * material.diameter:
         t.fail("initial_overlap", f"must be well below the diameter (< {0.1 * material.diameter:g} m)")
     if law == "hertz":

@@ -51,6 +51,7 @@ class Material:
     shear_modulus: float | None = None  # Pa, of the grains' solid (hertz)
     poisson_ratio: float | None = None  # of the grains' solid (hertz)
     friction: float | None = None      # Coulomb coefficient: recorded (the linearised contacts stick)
+    nonlinear: bool = False            # hertz, disordered packings: the Hertz law itself in the time loop
     working_overlap: float | None = None  # m, hertz: each contact's rest overlap (resolved, not a key)
     geometric_stiffness: float = 0.0   # N/m, hertz: prestress stiffness -f0 / L (resolved, not a key)
 
@@ -284,6 +285,9 @@ def _packing(raw, where, material: Material) -> Packing:
     for key, size in (("width", packing.width), ("height", packing.height)):
         if size < 2 * material.diameter:
             t.fail(key, f"must hold at least two grains (>= {2 * material.diameter:g} m), got {size:g}")
+    if material.nonlinear and packing.kind == "hexagonal":
+        raise UserError(f'{where}: [material] nonlinear: applies to a jittered or random packing under '
+                        'pressure (kind = "jittered" or "random"), whose contacts each have their own working point')
     if packing.kind == "hexagonal":
         for key in ("radius_spread", "target_porosity"):
             if getattr(packing, key) != getattr(d, key):
@@ -336,7 +340,8 @@ def _source(raw, where, packing: Packing, boundary: Boundary, material: Material
 
 def _run(raw, where, material: Material, boundary: Boundary) -> Run:
     t, d = _table(raw, where, "run", Run), Run()
-    mode = t.choice("time_dispersion", TIME_DISPERSION_DEFAULT[material.contact_law], TIME_DISPERSION)
+    mode = t.choice("time_dispersion", "none" if material.nonlinear else TIME_DISPERSION_DEFAULT[material.contact_law],
+                    TIME_DISPERSION)        # the transforms are exact for a linear model only
     run = Run(
         duration=t.number("duration", d.duration, positive=True),
         dt_safety=t.number("dt_safety", DT_SAFETY_DEFAULT["none" if mode == "none" else boundary.kind],

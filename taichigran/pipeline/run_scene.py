@@ -86,13 +86,17 @@ def run_scene(scene, out: Path, *, render: bool = True, fit: bool = True, progre
         sim = simulate(scene, progress=progress, threads=threads, show=show, frames_to=staging.dir,
                        checkpoints=ckpt)
         ckpt.close(sim.summary)
-        write_run(staging.dir, scene, sim, say=Progress(scene.name, progress).say)
+        say = Progress(scene.name, progress and scene.run.realisations >= SAY_FROM).say
+        write_run(staging.dir, scene, sim, say=say)
     except BaseException as err:
         ckpt.abandon(err)
         raise
     staging.commit()
     derive(out, scene, sim.summary, fit=fit, render=render, progress=progress)
     return sim.summary
+
+
+SAY_FROM = 8     # realisations from which writing and the coherent field take long enough to announce
 
 
 def write_run(folder: Path, scene, sim: Simulation, say=lambda text: None) -> None:

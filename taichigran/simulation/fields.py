@@ -14,9 +14,10 @@ class ModelFields:
     neighbour [N, S] i32 (empty slots point to the grain itself, normal 0 there), or where a few
     patterns of offsets cover every grain, pattern [N] u8 and offsets [P, S] i32, normal [N, S] vec2
     (unless compiled in), mass [N] kg, h_m = dt/m [N] s/kg (unless uniform), overlap [N, S] m (contact
-    law), springs [N, S] vec3 (N/m: each slot's k_n, k_t, k_g, per_contact), radius [N] m, h_i =
-    dt/I [N] and inertia [N] kg m^2 (rotation), wall_k [N] vec2 N/m (walls;
-    with the contact law also wall_edge_k and wall_overlap [N] vec4, N/m and m, per box edge),
+    law; nonlinear Hertz: each slot's rest overlap), springs [N, S] vec3 (N/m: each slot's k_n, k_t,
+    k_g, per_contact), radius [N] m (rotation, nonlinear Hertz), h_i = dt/I [N] and inertia [N] kg m^2
+    (rotation), wall_k [N] vec2 N/m (walls; with the contact law or nonlinear Hertz also wall_edge_k and
+    wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
     receiver_grain [R + 1] (the grain of each trace row, one pad entry), wavelet [steps] (the source's r_n,
     `upload_wavelet`). Receivers sharing a grain share its trace:
@@ -35,17 +36,18 @@ class ModelFields:
         self.mass = _upload(model.mass, real)
         if not scheme.uniform_mass:
             self.h_m = _upload(dt / model.mass, real)
-        if scheme.contact_law:
+        if scheme.contact_law or scheme.nonlinear:
             self.overlap = _upload(model.overlap, real)
         if scheme.per_contact:
             self.springs = _upload_vectors(model.slot_k, real)
-        if scheme.rotation:
+        if scheme.rotation or scheme.nonlinear:
             self.radius = _upload(model.radius, real)
+        if scheme.rotation:
             self.h_i = _upload(dt / model.inertia, real)
             self.inertia = _upload(model.inertia, real)
         if scheme.walls:
             self.wall_k = _upload(model.wall_k, real, vector=True)
-            if scheme.contact_law:
+            if scheme.contact_law or scheme.nonlinear:
                 self.wall_edge_k = _upload_vectors(model.wall_edge_k, real)
                 self.wall_overlap = _upload_vectors(model.wall_overlap, real)
         if scheme.damped:

@@ -68,6 +68,7 @@ class Scheme:
     k_g: float = 0.0               # N/m, prestress stiffness -f0 / L (hertz; 0: the term compiled away)
     per_contact: bool = False      # springs k_n, k_t, k_g read per slot (compressed hertz packings)
     receivers: int = 0             # distinct receiver grains (trace rows)
+    nonlinear: bool = False        # the Hertz law itself (per-contact packings): `hertz_slot`
 
     @property
     def paired(self) -> bool:
@@ -94,7 +95,8 @@ class Scheme:
                    h_m0=float(dt / model.mass[0]), source_id=int(model.source_id),
                    frequency=float(source.frequency), delay=float(source.delay),
                    amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g),
-                   per_contact=model.per_contact, receivers=len(np.unique(model.receiver_ids)))
+                   per_contact=model.per_contact, receivers=len(np.unique(model.receiver_ids)),
+                   nonlinear=model.nonlinear)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -104,10 +106,12 @@ class Scheme:
 @ti.func
 def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
                   b: ti.i32, i: ti.i32, count_open: ti.template()):
-    """Contact and wall force on grain i (N) and torque (N m), from state buffer b."""
+    """Contact and wall force on grain i (N) and torque (N m), from state buffer b; and with the
+    nonlinear Hertz law grain i's share of the contacts' potential energy (J; 0 otherwise)."""
     ui = state.u[b, i]
     f = ti.Vector([0.0, 0.0], dt=sc.real)
     tau = ti.cast(0.0, sc.real)
+    pot = ti.cast(0.0, sc.real)
     if ti.static(sc.paired):
         f = sc.k_n * paired_normal_force(sc, model, state, b, i, ui)
     for s in ti.static(range(sc.slots if sc.per_slot else 0)):     # empty slots: j = i, n0 = 0
@@ -118,7 +122,15 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
         else:
             n0 = model.normal[i, s]
         du = state.u[b, j] - ui
-        if ti.static(not sc.paired):
+        closed = True
+        if ti.static(sc.nonlinear):            # the Hertz law itself, prestress included (`hertz_slot`)
+            fh, closed, ph = hertz_slot(model, i, j, s, n0, du)
+            f += fh
+            pot += 0.5 * ph                    # each contact sits in both grains' tables
+            if ti.static(count_open):
+                if not closed and j > i:
+                    ti.atomic_add(record.open_contact_steps[None], 1.0)
+        elif ti.static(not sc.paired):
             stretch = n0.dot(du)
             if ti.static(sc.contact_law):
                 if stretch > model.overlap[i, s]:
@@ -134,21 +146,39 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
             if j != i:                         # an empty slot has no tangential spring
                 t0 = ti.Vector([-n0[1], n0[0]])
                 slip = t0.dot(du) - model.radius[i] * state.theta[b, i] - model.radius[j] * state.theta[b, j]
-                if ti.static(sc.per_contact):
-                    k_t = model.springs[i, s][1]
-                    f += k_t * slip * t0
-                    tau += model.radius[i] * k_t * slip
+                if closed:                     # (nonlinear Hertz: an open contact has none either)
+                    if ti.static(sc.nonlinear):
+                        slip -= state.slip_ref[i, s]       # the slip since the contact last closed
+                    if ti.static(sc.per_contact):
+                        k_t = model.springs[i, s][1]
+                        f += k_t * slip * t0
+                        tau += model.radius[i] * k_t * slip
+                        pot += 0.25 * k_t * slip * slip
+                    else:
+                        f += sc.k_s * slip * t0
+                        tau += model.radius[i] * sc.k_s * slip
                 else:
-                    f += sc.k_s * slip * t0
-                    tau += model.radius[i] * sc.k_s * slip
-        if ti.static(sc.k_g != 0.0 or sc.per_contact):   # prestress on the transverse stretch (0: empty slots)
+                    if ti.static(sc.nonlinear and count_open):    # stepping: it closes again unstrained
+                        state.slip_ref[i, s] = slip
+        if ti.static((sc.k_g != 0.0 or sc.per_contact) and not sc.nonlinear):   # prestress (0: empty slots)
             tg = ti.Vector([-n0[1], n0[0]])
             if ti.static(sc.per_contact):
                 f += model.springs[i, s][2] * tg.dot(du) * tg
             else:
                 f += sc.k_g * tg.dot(du) * tg
-    if ti.static(sc.walls and not sc.contact_law):
+    if ti.static(sc.walls and not sc.contact_law and not sc.nonlinear):
         f -= model.wall_k[i] * ui
+    if ti.static(sc.walls and sc.nonlinear):       # each wall contact under the Hertz law too
+        for e in ti.static(range(4)):
+            nw = ti.Vector(WALL_NORMALS[e], dt=sc.real)
+            k, d0 = model.wall_edge_k[i][e], model.wall_overlap[i][e]
+            dd = nw.dot(ui)                        # moving towards the wall deepens its overlap
+            force, energy = hertz_law(k, d0, dd)
+            f -= force * nw
+            pot += energy
+            if ti.static(count_open):
+                if k > 0 and d0 + dd <= 0:
+                    ti.atomic_add(record.open_contact_steps[None], 1.0)
     if ti.static(sc.walls and sc.contact_law):     # walls are contacts: they push, never pull
         for e in ti.static(range(4)):
             nw = ti.Vector(WALL_NORMALS[e], dt=sc.real)
@@ -158,7 +188,47 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
                 if ti.static(count_open):
                     ti.atomic_add(record.open_contact_steps[None], 1.0)
             f += k * gap * nw
-    return f, tau
+    return f, tau, pot
+
+
+@ti.func
+def hertz_law(k, d0, dd):
+    """The Hertz law about a working point of stiffness k (N/m) at overlap d0 (m), for an overlap change
+    dd (m): F(delta) = C max(delta, 0)^(3/2) with C = 2 k / (3 sqrt d0), so that F'(d0) = k; returns
+    F(d0 + dd) - F(d0) (N) and the potential U(d0 + dd) - U(d0) - F(d0) dd (J, U = 2/5 C delta^(5/2)),
+    as F(d0) d0 g(dd / d0), g(x) = ((1 + x)^(5/2) - 1 - 5/2 x) / (5/2), by its series where |x| is
+    small (the difference would lose the digits of a wave of 1e-12 m on a 1e-6 m overlap). 0 where k = 0."""
+    d0s = ti.max(d0, 1e-30)
+    c = 2.0 * k / (3.0 * ti.sqrt(d0s))
+    f0 = c * d0 * ti.sqrt(d0)
+    dp = ti.max(d0 + dd, 0.0)
+    x = dd / d0s
+    g = 0.4 * (dp * dp * ti.sqrt(dp) / (d0s * d0s * ti.sqrt(d0s)) - 1.0) - x
+    if ti.abs(x) < 1e-2:                       # (1 + x)^(5/2) = 1 + 5/2 x + 15/8 x^2 + 5/16 x^3 - 5/128 x^4 + ...
+        g = x * x * (0.75 + x * (0.125 - x * 0.015625))
+    return c * dp * ti.sqrt(dp) - f0, f0 * d0 * g
+
+
+@ti.func
+def hertz_slot(model: ti.template(), i, j, s: ti.template(), n0, du):
+    """Slot s of grain i under the Hertz law itself (docs/contacts.md, 'The nonlinear law'): the overlap
+    from the exact distance |L0 n0 + du| (L0 = R_i + R_j - delta0 the rest separation, delta0 the slot's
+    working-point overlap), the force F(delta) along the current line of centres less the rest force
+    F(delta0) n0 (`hertz_law`: its linearisation is the slot's k_n along n0 and the prestress
+    -F(delta0) / L0 across it). The changes of distance from the dot products, without a difference of
+    lengths: dist - L0 = (2 L0 n0.du + du.du) / (dist + L0). Returns (force on i (N), closed, the
+    contact's potential (J): hertz_law's plus the rest force's F(delta0) (n0.du - (dist - L0)))."""
+    d0 = model.overlap[i, s]
+    rest = model.radius[i] + model.radius[j] - d0
+    sep = rest * n0 + du
+    dist = ti.max(sep.norm(), 1e-30)
+    q, w = n0.dot(du), du.dot(du)
+    stretch = (2.0 * rest * q + w) / (dist + rest)             # dist - L0: the overlap falls by it
+    k = model.springs[i, s][0]
+    extra, energy = hertz_law(k, d0, -stretch)
+    f0 = 2.0 * k / 3.0 * d0                                    # F(delta0) = 2/3 k delta0
+    force = -(extra + f0) * sep / dist + f0 * n0
+    return force, d0 - stretch > 0, energy + f0 * (q * stretch - w) / (dist + rest)
 
 
 @ti.func
@@ -207,21 +277,11 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
     """Step n of grain i: force, leapfrog with the mid-step dashpot, tallies; with
     `sample`, grain i's share of the energy before the step from the force it computes anyway."""
     b = n % 2
-    f, tau = contact_force(sc, model, state, record, b, i, True)
+    f, tau, _ = contact_force(sc, model, state, record, b, i, True)
     if ti.static(sample):
         grain_energy(sc, model, state, record, b, i, f, tau)
-    fs = ti.Vector([0.0, 0.0], dt=sc.real)
-    if is_source(sc, model, i):
-        fs = source_force(sc, model, n)
-        f += fs
     v_old = state.v[i]
-    hm = ti.cast(sc.h_m0, sc.real)
-    if ti.static(not sc.uniform_mass):
-        hm = model.h_m[i]
-    v_new = v_old + hm * f
-    if ti.static(sc.damped):
-        ai = model.a[i]
-        v_new = ((1.0 - ai) * v_old + hm * f) / (1.0 + ai)
+    v_new, fs = new_velocity(sc, model, state, n, i, f)
     v_mid = 0.5 * (v_old + v_new)
     if ti.static(sc.damped):
         ci = model.damping[i]
@@ -235,6 +295,24 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
         w_new = state.omega[i] + model.h_i[i] * tau
         state.omega[i] = w_new
         state.theta[1 - b, i] = state.theta[b, i] + sc.dt * w_new
+
+
+@ti.func
+def new_velocity(sc: ti.template(), model: ti.template(), state: ti.template(), n: ti.i32, i: ti.i32, f):
+    """(v_{n+1/2}, the source force F_src(t_n)) of grain i from its contact force f at step n: the
+    leapfrog with the mid-step dashpot."""
+    fs = ti.Vector([0.0, 0.0], dt=sc.real)
+    if is_source(sc, model, i):
+        fs = source_force(sc, model, n)
+    v_old = state.v[i]
+    hm = ti.cast(sc.h_m0, sc.real)
+    if ti.static(not sc.uniform_mass):
+        hm = model.h_m[i]
+    v_new = v_old + hm * (f + fs)
+    if ti.static(sc.damped):
+        ai = model.a[i]
+        v_new = ((1.0 - ai) * v_old + hm * (f + fs)) / (1.0 + ai)
+    return v_new, fs
 
 
 @ti.func
@@ -259,6 +337,24 @@ def grain_energy(sc: ti.template(), model: ti.template(), state: ti.template(), 
         record.kinetic[None] += ti.cast(kin_rot, ti.f64)
         pot_rot = -0.5 * (state.theta[b, i] - sc.dt * state.omega[i]) * tau
         record.potential[None] += ti.cast(pot_rot, ti.f64)
+    ti.atomic_max(record.max_displacement[None], ti.cast(state.u[b, i].norm(), ti.f64))
+
+
+@ti.func
+def hertz_energy(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+                 b: ti.i32, i: ti.i32):
+    """With the nonlinear Hertz law, grain i's K_{n-1/2} and P_{n-1/2} = (U(u_{n-1}) + U(u_n)) / 2 (J),
+    its share of the contacts' own potential at the two states the buffers hold (a pass of its own
+    before the step, which overwrites them): the leapfrog's energy to O(dt^2), as the law has no exact
+    discrete one; and |u_n| (m) to the largest seen."""
+    vi = state.v[i]
+    _, _, pot_now = contact_force(sc, model, state, record, b, i, False)
+    _, _, pot_before = contact_force(sc, model, state, record, 1 - b, i, False)
+    kin = 0.5 * model.mass[i] * vi.dot(vi)
+    if ti.static(sc.rotation):
+        kin += 0.5 * model.inertia[i] * state.omega[i] * state.omega[i]
+    record.kinetic[None] += ti.cast(kin, ti.f64)
+    record.potential[None] += ti.cast(0.5 * (pot_now + pot_before), ti.f64)
     ti.atomic_max(record.max_displacement[None], ti.cast(state.u[b, i].norm(), ti.f64))
 
 
@@ -290,8 +386,11 @@ def fused_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
     for k in ti.static(range(count)):
         if ti.static(k in range(0, count * (period > 0), max(period, 1))):     # a sample step
             begin_sample(record, s + k // period)
+            if ti.static(sc.nonlinear):        # the energy first, from both buffers (`hertz_energy`)
+                for i in range(grains):
+                    hertz_energy(sc, model, state, record, (n0 + k) % 2, i)
             for i in range(grains):
-                step_grain(sc, model, state, record, n0 + k, i, True)
+                step_grain(sc, model, state, record, n0 + k, i, ti.static(not sc.nonlinear))
             end_sample(record, s + k // period)
         else:
             for i in range(grains):
@@ -311,8 +410,11 @@ def serial_steps(sc: ti.template(), model: ti.template(), state: ti.template(), 
         n = n0 + k
         if n % every == 0:
             begin_sample(record, n // every)
+            if ti.static(sc.nonlinear):
+                for i in range(sc.n):
+                    hertz_energy(sc, model, state, record, n % 2, i)
             for i in range(sc.n):
-                step_grain(sc, model, state, record, n, i, True)
+                step_grain(sc, model, state, record, n, i, ti.static(not sc.nonlinear))
             end_sample(record, n // every)
         else:
             for i in range(sc.n):
@@ -337,8 +439,11 @@ def energy(sc: ti.template(), model: ti.template(), state: ti.template(), record
     begin_sample(record, s)
     b = n_done % 2
     for i in range(grains):
-        f, tau = contact_force(sc, model, state, record, b, i, False)
-        grain_energy(sc, model, state, record, b, i, f, tau)
+        if ti.static(sc.nonlinear):
+            hertz_energy(sc, model, state, record, b, i)
+        else:
+            f, tau, _ = contact_force(sc, model, state, record, b, i, False)
+            grain_energy(sc, model, state, record, b, i, f, tau)
     end_sample(record, s)
 
 
@@ -347,6 +452,6 @@ def forces(sc: ti.template(), model: ti.template(), state: ti.template(), record
            b: ti.i32, force: ti.template(), torque: ti.template()):
     """force [N] vec2 (N) and torque [N] (N m) of state buffer b, sources and dashpots left out."""
     for i in range(sc.n):
-        f, tau = contact_force(sc, model, state, record, b, i, False)
+        f, tau, _ = contact_force(sc, model, state, record, b, i, False)
         force[i] = f
         torque[i] = tau

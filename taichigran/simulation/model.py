@@ -61,6 +61,7 @@ class Model:
     contact_k: np.ndarray = None        # [M, 3] N/m, per-contact k_n, k_t, k_g (compressed hertz packings)
     slot_k: np.ndarray = None           # [N, S, 3] N/m, the same per slot (0 in empty slots)
     compression: list = None            # per realisation: how its packing was compressed (geometry.pressed)
+    nonlinear: bool = False             # the Hertz law itself in the time loop (per-contact packings)
 
     def __post_init__(self):
         if self.wall_edge_k is None:
@@ -180,7 +181,8 @@ def merge(models: list) -> Model:
                  realisation=np.concatenate([np.full(m.n, r) for r, m in enumerate(models)]),
                  grains_per_realisation=first.n, lattice=all(m.lattice for m in models),
                  offsets=np.array(shifts),
-                 compression=[c for m in models for c in m.compression] if first.compression else None)
+                 compression=[c for m in models for c in m.compression] if first.compression else None,
+                 nonlinear=first.nonlinear)
 
 
 def _outermost(packing: Packing, edge: int) -> np.ndarray:
@@ -228,6 +230,8 @@ def build_model(scene, packing: Packing) -> Model:
     wall_overlap = np.zeros_like(wall_edge_k)
     if mat.contact_law == "contact":
         wall_overlap = np.where(wall_edge_k > 0, wall_preload(normal, overlap), 0.0)
+    if mat.nonlinear:                          # the Hertz law about each wall contact's own overlap
+        wall_overlap = packing.wall_overlap.copy()
     source_id = packing.nearest(scene.source.position)
     receiver_ids = np.array([packing.nearest(p) for g in scene.receivers for p in g.positions], np.int64)
     return Model(packing=packing, mass=mass, inertia=0.5 * mass * radius ** 2, radius=radius,
@@ -236,7 +240,7 @@ def build_model(scene, packing: Packing) -> Model:
                  boundary=boundary, contact_law=mat.contact_law, source_id=source_id,
                  receiver_ids=receiver_ids, dashpot_coefficient=c_n, lattice=lattice, wall_edge_k=wall_edge_k,
                  wall_overlap=wall_overlap, compression=[packing.info] if isinstance(packing, PressedPacking)
-                 else None, **springs)
+                 else None, nonlinear=mat.nonlinear, **springs)
 
 
 def _per_contact(packing: PressedPacking, neighbour: np.ndarray):

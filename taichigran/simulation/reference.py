@@ -1,8 +1,9 @@
 """The NumPy reference stepper: the scheme of the kernels (docs/model.md, 'Time integration' and
 'Semi-implicit damping'), leapfrog with the dashpots taken at the mid-step velocity, for real or
 complex (Bloch) fields, in f64 or f32. The stiffness is anything with `K @ u`: a sparse matrix
-(`Model.stiffness_matrix`, the Bloch strips of the absorption measurement) or `Gather`, the contact
-forces gathered over the neighbour table as the kernels gather them (the bench's NumPy throughput).
+(`Model.stiffness_matrix`, the Bloch strips of the absorption measurement), `Gather`, the contact
+forces gathered over the neighbour table as the kernels gather them (the bench's NumPy throughput), or
+`Hertz`, the nonlinear Hertz law's forces (not a matrix: `K @ x` is -F(x)).
 The tests hold the kernels of `taichigran.simulation.kernels` equal to it to round-off.
 """
 from __future__ import annotations
@@ -29,6 +30,59 @@ class Gather:
         du = u[self.neighbour] - u[:, None, :]            # [N, S, 2]
         stretch = np.einsum("nsk,nsk->ns", self.normal, du)
         return (-self.k_n * np.einsum("ns,nsk->nk", stretch, self.normal)).reshape(-1)
+
+
+class Hertz:
+    """-F(x) of the nonlinear Hertz law (`kernels.hertz_slot`), computed per contact from the rest
+    positions (not per slot from the normals, as the kernels do): x = [u (2N), theta (N)], the force
+    on each contact's pair F(delta) along the current line of centres less its rest force along the
+    rest normal, F = C max(delta, 0)^(3/2) with C = 2 k_n / (3 sqrt(delta_0)); the Mindlin spring k_t
+    on the slip since the contact last closed (each call a step: an open contact's slip is noted);
+    each wall contact under the same law. `K @ x` is -F(x), so `integrate` steps it like a stiffness
+    matrix (give it wall_k = 0 and `inertia`)."""
+
+    def __init__(self, model):
+        p = model.packing
+        self.n, self.dtype = model.n, np.dtype(np.float64)
+        self.shape = (3 * model.n, 3 * model.n)
+        self.a, self.b = p.contacts.T
+        self.xy, self.r = p.xy, model.radius
+        rest = p.xy[self.b] - p.xy[self.a]
+        self.n0 = rest / np.linalg.norm(rest, axis=1)[:, None]
+        self.d0, self.kn, self.kt = p.overlap, model.contact_k[:, 0], model.contact_k[:, 1]
+        self.kw, self.dw0 = model.wall_edge_k, model.wall_overlap
+        self.slip_ref = np.zeros(len(self.a))             # each contact's slip when it was last open
+        self.normals = np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]])
+
+    @staticmethod
+    def law(k, d0, delta):
+        """F(delta) and F(d0) (N) of the Hertz law through stiffness k at overlap d0."""
+        c = np.where(k > 0, 2 * k / (3 * np.sqrt(np.maximum(d0, 1e-300))), 0.0)
+        return c * np.maximum(delta, 0.0) ** 1.5, c * d0 ** 1.5
+
+    def __matmul__(self, x):
+        n, a, b = self.n, self.a, self.b
+        u, theta = x[:2 * n].reshape(-1, 2), x[2 * n:]
+        sep = self.xy[b] + u[b] - self.xy[a] - u[a]
+        dist = np.linalg.norm(sep, axis=1)
+        delta = self.r[a] + self.r[b] - dist
+        big, f0 = self.law(self.kn, self.d0, delta)
+        on_a = -big[:, None] * sep / dist[:, None] + f0[:, None] * self.n0
+        t0 = np.stack([-self.n0[:, 1], self.n0[:, 0]], axis=1)
+        slip = np.einsum("ck,ck->c", t0, u[b] - u[a]) - self.r[a] * theta[a] - self.r[b] * theta[b]
+        closed = delta > 0
+        ft = np.where(closed, self.kt * (slip - self.slip_ref), 0.0)
+        self.slip_ref = np.where(closed, self.slip_ref, slip)     # an open contact closes again unstrained
+        on_a += ft[:, None] * t0
+        force, torque = np.zeros((n, 2)), np.zeros(n)
+        np.add.at(force, a, on_a)
+        np.add.at(force, b, -on_a)
+        np.add.at(torque, a, self.r[a] * ft)
+        np.add.at(torque, b, self.r[b] * ft)
+        for e, nw in enumerate(self.normals):
+            fw, fw0 = self.law(self.kw[:, e], self.dw0[:, e], self.dw0[:, e] + u @ nw)
+            force -= (fw - fw0)[:, None] * nw
+        return -np.concatenate([force.reshape(-1), torque])
 
 
 def integrate(K, mass, damping, wall_k, dt: float, steps: int, u0=None, v0=None, *, record=(),

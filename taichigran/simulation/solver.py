@@ -63,7 +63,8 @@ class Solver:
         self.K = steps_per_launch
         patterns = offset_patterns(model)
         self.scheme = Scheme.of(model, source, dt=dt, precision=precision, patterns=patterns)
-        self.state = State(model.n, self.scheme.real, model.rotation)
+        self.state = State(model.n, self.scheme.real, model.rotation,
+                           slip_slots=self.scheme.slots if self.scheme.nonlinear and model.rotation else 0)
         self.fields = ModelFields(model, self.scheme, patterns)
         self.correction = correction
         self.stepped = steps + (correction.extra_steps if correction else 0)

@@ -9,6 +9,8 @@
     v      [N] vec2      m/s    velocity at half steps: v_{n-1/2} before step n, v_{n+1/2} after it
     theta  [2, N]        rad    rotation, double-buffered like u     } only with tangential springs
     omega  [N]           rad/s  spin at half steps                   } (Ks > 0)
+    slip_ref [N, S]      m      nonlinear Hertz with turning grains: each slot's slip when its contact
+                                was last open (its tangential spring starts afresh when it closes)
 
 `Record`, what the pass writes down as it goes:
     trace  [R, steps] vec2  m/s  v_{n+1/2} of each receiver grain after step n (the solver forms the mid-step mean)
@@ -67,12 +69,14 @@ def _load(obj, arrays: dict, cut: "dict | None" = None):
 class State:
     """u, v (and theta, omega when `rotation`) of `n` grains in precision `real` (ti.f32 or ti.f64)."""
 
-    def __init__(self, n: int, real, rotation: bool):
+    def __init__(self, n: int, real, rotation: bool, slip_slots: int = 0):
         self.u = ti.Vector.field(2, real, shape=(2, n))
         self.v = ti.Vector.field(2, real, shape=n)
         if rotation:
             self.theta = ti.field(real, shape=(2, n))
             self.omega = ti.field(real, shape=n)
+        if slip_slots:
+            self.slip_ref = ti.field(real, shape=(n, slip_slots))
 
     def displacement(self, n_done: int) -> np.ndarray:
         """[N, 2] m, u_n after n_done steps."""
