@@ -7,7 +7,10 @@ strain, the grains are moved to the minimum of the Hertz energy (frictionless, r
 walls; grain-wall contacts with R* = R and the rigid wall's E* = 2 G / (1 - nu)) by damped Newton steps
 on the analytic Hessian, the contacts found afresh at every step, until the largest net force on a grain
 is below TOLERANCE x the mean contact force. The strain is servo-controlled (secant on log p) until
-the walls' mean pressure is the target to PRESSURE_TOLERANCE: contacts close as it rises.
+the walls' mean pressure is the target to PRESSURE_TOLERANCE: contacts close as it rises. Where the
+secant does not get there in MAX_SERVO strains (a loose packing whose walls lose contact, then an
+overshoot), the strain is bracketed and halved instead; a compression that still fails is an error,
+never a packing.
 
 Units inside: lengths in the mean diameter D, forces in E* D^2 (E* of two grains), so the Hertz
 energy of a contact is 8/15 sqrt(R*) delta^(5/2) and its force 4/3 sqrt(R*) delta^(3/2).
@@ -147,18 +150,50 @@ def compress(xy, radius, box, pressure: float, thickness: float, shear_modulus: 
     history = [(0.0, None, x)]
     strain = start_strain + _affine_guess(x, r, b0, target)
     for _ in range(MAX_SERVO):
-        b = _scaled(b0, strain)
-        if history:                        # affine start from the last equilibrium
-            s = (1 - strain) / (1 - history[-1][0])
-            x = centre + (history[-1][2] - centre) * s
-        x, residual = relax(x, r, b)
-        p = _pressure(x, r, b)
+        x, residual, p, b = _at(strain, history[-1], r, b0, centre)
         history.append((strain, p, x))
         history = [h for h in history if h[1] is not None]
-        if p > 0 and abs(p / target - 1) < PRESSURE_TOLERANCE:
+        if _reached(p, target):
             break
         strain = _next_strain(history, target)
+    else:                                  # the secant wandered (walls lost, then overshot): bracket it
+        x, residual, p, b, strain = _bisect(history, target, r, b0, centre)
     return _result(x, r, b, D, e_eff, p * e_eff * D / thickness, residual, strain)
+
+
+def _reached(p, target) -> bool:
+    return p > 0 and abs(p / target - 1) < PRESSURE_TOLERANCE
+
+
+def _at(strain, start, r, b0, centre):
+    """(x, residual, pressure, box) at equilibrium at `strain`, from the state `start` (strain, p, x)
+    scaled affinely to it."""
+    b = _scaled(b0, strain)
+    s = (1 - strain) / (1 - start[0])
+    x = centre + (start[2] - centre) * s
+    x, residual = relax(x, r, b)
+    return x, residual, _pressure(x, r, b), b
+
+
+def _bisect(history, target, r, b0, centre):
+    """The strain between the largest below the target pressure and the smallest above it, halved
+    (from the state below, scaled) until the walls carry the target; the states of `history` as the
+    first bracket, the strain raised from the highest tried until a state lies above. RuntimeError
+    where MAX_SERVO more steps do not reach it."""
+    tried = list(history)
+    for _ in range(2 * MAX_SERVO):
+        below = max((h for h in tried if h[1] < target), key=lambda h: h[0], default=None)
+        above = min((h for h in tried if h[1] >= target), key=lambda h: h[0], default=None)
+        start = below or min(tried, key=lambda h: h[0])
+        strain = (below[0] + above[0]) / 2 if below and above else max(h[0] for h in tried) + 2e-3
+        if any(abs(strain - h[0]) < 1e-12 for h in tried):      # no bracket left to halve
+            break
+        x, residual, p, b = _at(strain, start, r, b0, centre)
+        if _reached(p, target):
+            return x, residual, p, b, strain
+        tried.append((strain, p, x))
+    raise RuntimeError(f"compression: the walls did not reach the pressure (target {target:.4g} E* D) "
+                       f"at strains {min(h[0] for h in tried):.4g} to {max(h[0] for h in tried):.4g}")
 
 
 def _affine_guess(x, r, box, target) -> float:

@@ -15,10 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from taichigran.errors import UserError
 from taichigran.geometry import compress, disorder
 from taichigran.geometry.packing import Packing
 
 VERSION = 1                # part of the cache key: bump when the compression changes its output
+REACHED = 1e-3             # the walls' pressure within this of the target, or the packing is refused
 
 
 @dataclass(frozen=True)
@@ -38,8 +40,17 @@ def pressed(packing: Packing, material, pressure: float, *, cache: bool = True) 
     (config.scene.Material: shear_modulus, poisson_ratio, thickness), cached on disk."""
     folder = disorder.cache_dir() if cache else None
     path = folder / f"pressed-{_key(packing, material, pressure)}.npz" if folder else None
-    return disorder.cached(path, PressedPacking, lambda: _compressed(packing, material, pressure),
-                           "compressed packing")
+    try:
+        out = disorder.cached(path, PressedPacking, lambda: _compressed(packing, material, pressure),
+                              "compressed packing")
+    except RuntimeError as err:            # compress: no strain brings the walls to the pressure
+        raise UserError(f"[packing] pressure: {err}; try another seed or pressure") from None
+    reached = out.info.get("pressure", 0.0)
+    if not (out.n and abs(reached / pressure - 1) < REACHED):    # a servo that failed: never a packing
+        raise UserError(f"[packing] pressure: the compression of this packing ({len(packing.radius)} grains) did "
+                        f"not reach {pressure:g} Pa (the walls carry {reached:.4g} Pa, {out.n} grains in contact): "
+                        "the packing is too loose there; try another seed or pressure")
+    return out
 
 
 def _compressed(packing: Packing, material, pressure: float) -> PressedPacking:
