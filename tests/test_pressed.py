@@ -155,3 +155,24 @@ def test_the_memory_estimate_counts_the_per_contact_springs(built):
     est = footprint.estimate(scene)
     ratio = (est.memory["model"] / est.grains) / (nbytes(model) / model.n)
     assert 0.8 <= ratio <= 1.5, ratio
+
+
+def test_a_compression_that_misses_its_pressure_is_refused(built, monkeypatch):
+    """A servo that ends with the walls off the target (a packing too loose there) is an error in one
+    line, never a packing (nor a cached one); one that finds no strain at all, likewise."""
+    from taichigran.geometry import compress, pressed
+
+    scene, _, _, _ = built
+    packing = build_packing(scene.packing, scene.material.diameter)
+    real = compress.compress
+    monkeypatch.setattr(compress, "compress", lambda *a, **k: dataclasses.replace(real(*a, **k), pressure=0.0))
+    with pytest.raises(UserError, match=r"^\[packing\] pressure: the compression of this packing .* did not "
+                                        r"reach 1e\+06 Pa \(the walls carry 0 Pa") as err:
+        pressed.pressed(packing, scene.material, 1e6, cache=False)
+    assert "\n" not in str(err.value)
+
+    def fails(*a, **k):
+        raise RuntimeError("compression: the walls did not reach the pressure")
+    monkeypatch.setattr(compress, "compress", fails)
+    with pytest.raises(UserError, match=r"^\[packing\] pressure: compression: the walls did not reach"):
+        pressed.pressed(packing, scene.material, 1e6, cache=False)
