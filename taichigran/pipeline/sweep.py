@@ -298,6 +298,7 @@ def _write_results(sweep: Sweep, table: dict, notes: list, rerun: list, finished
         save_text(sweep.out / "map.md", f"# {sweep.name}: l against distance, frequency and model (SI: m, Hz, "
                                         f"m/s)\n\n{format_map(rows)}\n\n{format_spreads(rows)}\n")
         plot_map(sweep.out / "map.png", rows, title=sweep.name)
+        (sweep.out / "sweep.png").unlink(missing_ok=True)      # one chart: this sweep's
         return sweep.out / "map.png"
     for name in ("map.png", "map.md"):
         (sweep.out / name).unlink(missing_ok=True)
