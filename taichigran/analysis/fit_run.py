@@ -236,10 +236,10 @@ def _prepare(run_dir, traces, summary, cfg, frequency):
     if "box" in models and kind in ("absorbing", "layer"):
         warnings.append("box model fitted to a run with absorbing boundaries")
     origin = np.array(box4[:2], float) if box_ok else np.zeros(2)
-    available, more, kind = _velocities(summary)
+    available, more, coherent_kind = _velocities(summary)
     v_used, v_label, most = choose_velocity(cfg.velocity, available, where)
     if v_label == "coherent":                 # fit.json says which coherent velocity: group or phase
-        v_label = f"coherent {kind}"
+        v_label = f"coherent {coherent_kind}"
     t = np.asarray(traces["t"], float)
     run = _Run(dir=run_dir, scene=scene, cfg=cfg, t=t, dt=float(np.mean(np.diff(t))), frequency=frequency,
                distance=distance, receiver_xy=np.asarray(traces["receiver_grain_xy"], float) - origin,
