@@ -206,7 +206,8 @@ def test_a_sweep_with_several_models_fits_each_and_draws_the_map(tmp_path):
     others), a table row per model, and for a grid that leaves the packing alone the map (map.png,
     map.md) instead of the porosity chart; a missing model's fit is all a rerun redoes."""
     path = write_sweep(tmp_path, '"source.frequency" = [300e3, 400e3]',
-                       'models = ["free", "lattice"]\n[set]\n"packing.vacancy_fraction" = 0.1\n"run.duration" = 40e-6')
+                       'models = ["free", "lattice"]\n[set]\n"packing.vacancy_fraction" = 0.1\n"run.duration" = 40e-6\n'
+                       '"boundary.kind" = "rigid"')          # a coda to fit: the walls keep the energy
     out = tmp_path / "out"
     first = sweep_mod.run_sweep(path, workers=0, progress=False)
     assert first["ran"] == 2
