@@ -7,6 +7,7 @@ import taichi as ti
 
 from taichigran.config import scene as scene_mod
 from taichigran.simulation import kernels
+from taichigran.simulation.solver import Solver
 
 BASE = {
     "name": "test",
@@ -17,6 +18,12 @@ BASE = {
     "run": {"duration": 20e-6, "arch": "cpu"},
     "output": {"frame_interval": 0.0},
 }
+
+# a small random glass packing compressed to 1 MPa (tests of the hertz law, linearised or not)
+GLASS = {"preset": "glass", "contact_law": "hertz"}
+GLASS_RANDOM = {"packing": {"kind": "random", "width": 8e-3, "height": 6e-3, "radius_spread": 0.1, "pressure": 1e6},
+                "source": {"position": [4e-3, 3e-3], "frequency": 100e3},
+                "receivers": [{"position": [6e-3, 3e-3]}], "run": {"duration": 30e-6, "arch": "cpu"}}
 
 
 def make_scene(**tables):
@@ -41,3 +48,16 @@ def pass_forces_and_stiffness(solver, model, u, theta):
 @pytest.fixture
 def scene_factory():
     return make_scene
+
+
+def solver_from(model, scene, u, theta, v=None, omega=None, steps=1, serial=False):
+    """A Solver of `model` at half its critical step with state buffer 0 at u [N, 2], theta [N] (and
+    v, omega when given)."""
+    solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=steps, serial=serial,
+                    threads=1 if serial else None)
+    solver.state.u.from_numpy(np.stack([u, np.zeros_like(u)]))
+    solver.state.theta.from_numpy(np.stack([theta, np.zeros_like(theta)]))
+    if v is not None:
+        solver.state.v.from_numpy(v)
+        solver.state.omega.from_numpy(omega)
+    return solver

@@ -7,7 +7,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import make_scene, pass_forces_and_stiffness
+from conftest import GLASS as HERTZ
+from conftest import GLASS_RANDOM, make_scene, pass_forces_and_stiffness, solver_from
 
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
@@ -15,12 +16,9 @@ from taichigran.physics.wavelet import ricker
 from taichigran.pipeline.run_scene import simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import Hertz, integrate
-from taichigran.simulation.solver import Solver
 
-GLASS = {"preset": "glass", "contact_law": "hertz", "nonlinear": True}
-RANDOM = {"kind": "random", "width": 8e-3, "height": 6e-3, "radius_spread": 0.1, "pressure": 1e6}
-SMALL = {"packing": RANDOM, "source": {"position": [4e-3, 3e-3], "frequency": 100e3},
-         "receivers": [{"position": [6e-3, 3e-3]}], "run": {"duration": 30e-6, "arch": "cpu"}}
+GLASS = {**HERTZ, "nonlinear": True}
+SMALL = GLASS_RANDOM
 
 
 @pytest.fixture(scope="module")
@@ -31,16 +29,6 @@ def built(tmp_path_factory):
         scene = make_scene(material=GLASS, **SMALL)
         model = model_mod.build_model(scene, build_packing(scene.packing, scene.material.diameter))
     return scene, model, cache
-
-
-def solver_from(model, scene, u, theta, v=None, omega=None, steps=1):
-    solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=steps)
-    solver.state.u.from_numpy(np.stack([u, np.zeros_like(u)]))
-    solver.state.theta.from_numpy(np.stack([theta, np.zeros_like(theta)]))
-    if v is not None:
-        solver.state.v.from_numpy(v)
-        solver.state.omega.from_numpy(omega)
-    return solver
 
 
 def test_the_kernels_forces_are_the_hertz_law_and_tend_to_the_linear_model(built):

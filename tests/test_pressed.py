@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import make_scene, pass_forces_and_stiffness
+from conftest import GLASS, GLASS_RANDOM, make_scene, pass_forces_and_stiffness, solver_from
 
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
@@ -15,12 +15,9 @@ from taichigran.physics.wavelet import ricker
 from taichigran.pipeline.run_scene import simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import integrate
-from taichigran.simulation.solver import Solver
 
-GLASS = {"preset": "glass", "contact_law": "hertz"}
-RANDOM = {"kind": "random", "width": 8e-3, "height": 6e-3, "radius_spread": 0.1, "pressure": 1e6}
-SMALL = {"packing": RANDOM, "source": {"position": [4e-3, 3e-3], "frequency": 100e3},
-         "receivers": [{"position": [6e-3, 3e-3]}], "run": {"duration": 30e-6, "arch": "cpu"}}
+SMALL = GLASS_RANDOM
+RANDOM = SMALL["packing"]
 
 
 @pytest.fixture(scope="module")
@@ -59,17 +56,6 @@ def test_each_contact_has_its_own_springs_from_the_compressed_packing(built):
                                     build_packing(make_scene(material=GLASS, packing={"pressure": 1e6}).packing,
                                                   scene.material.diameter))
     assert not lattice.per_contact                                       # the lattice keeps its scalars
-
-
-def solver_from(model, scene, u, theta, v=None, omega=None, steps=1, serial=False):
-    solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=steps, serial=serial,
-                    threads=1 if serial else None)
-    solver.state.u.from_numpy(np.stack([u, np.zeros_like(u)]))
-    solver.state.theta.from_numpy(np.stack([theta, np.zeros_like(theta)]))
-    if v is not None:
-        solver.state.v.from_numpy(v)
-        solver.state.omega.from_numpy(omega)
-    return solver
 
 
 def test_kernel_forces_of_per_contact_springs_are_minus_k_u(built):

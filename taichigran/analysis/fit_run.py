@@ -275,15 +275,15 @@ def _velocities(summary):
         v = _get(summary, *keys)
         if is_number(v) and v > 0:
             out[name] = float(v)
+    kind = None
     v, _, why = ensemble.fit_velocity(summary)     # the coherent P group (or phase) velocity: analysis.ensemble
     if v is not None:
         out["coherent"] = v
         if why != "coherent":
             warn.append(f"the coherent velocity is the {why[len('coherent '):]}")
-        out["coherent_kind"] = "phase" if why != "coherent" else "group"
+        kind = "phase" if why != "coherent" else "group"
     elif not ensemble.is_perfect_lattice(_scene(summary)):
         warn.append(f"{why}: the fit uses the lattice's velocity, which a disordered packing need not share")
-    kind = out.pop("coherent_kind", None)
     ref = out.get("eq10")
     for name in [k for k in out if k != "eq10"]:
         if ref and not ref / 3 <= out[name] <= 3 * ref:

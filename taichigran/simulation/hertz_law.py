@@ -11,7 +11,7 @@ import taichi as ti
 def hertz_law(k, d0, dd):
     """The Hertz law about a working point of stiffness k (N/m) at overlap d0 (m), for an overlap change
     dd (m): F(delta) = C max(delta, 0)^(3/2) with C = 2 k / (3 sqrt d0), so that F'(d0) = k; returns
-    F(d0 + dd) - F(d0) (N) and the potential U(d0 + dd) - U(d0) - F(d0) dd (J, U = 2/5 C delta^(5/2)),
+    F(d0 + dd) - F(d0) (N), the potential U(d0 + dd) - U(d0) - F(d0) dd (J, U = 2/5 C delta^(5/2)) and F(d0),
     as F(d0) d0 g(dd / d0), g(x) = ((1 + x)^(5/2) - 1 - 5/2 x) / (5/2), by its series where |x| is
     small (the difference would lose the digits of a wave of 1e-12 m on a 1e-6 m overlap). 0 where k = 0."""
     d0s = ti.max(d0, 1e-30)
@@ -22,7 +22,7 @@ def hertz_law(k, d0, dd):
     g = 0.4 * (dp * dp * ti.sqrt(dp) / (d0s * d0s * ti.sqrt(d0s)) - 1.0) - x
     if ti.abs(x) < 1e-2:                       # (1 + x)^(5/2) = 1 + 5/2 x + 15/8 x^2 + 5/16 x^3 - 5/128 x^4 + ...
         g = x * x * (0.75 + x * (0.125 - x * 0.015625))
-    return c * dp * ti.sqrt(dp) - f0, f0 * d0 * g
+    return c * dp * ti.sqrt(dp) - f0, f0 * d0 * g, f0
 
 
 @ti.func
@@ -41,7 +41,6 @@ def hertz_slot(model: ti.template(), i, j, s: ti.template(), n0, du):
     q, w = n0.dot(du), du.dot(du)
     stretch = (2.0 * rest * q + w) / (dist + rest)             # dist - L0: the overlap falls by it
     k = model.springs[i, s][0]
-    extra, energy = hertz_law(k, d0, -stretch)
-    f0 = 2.0 * k / 3.0 * d0                                    # F(delta0) = 2/3 k delta0
+    extra, energy, f0 = hertz_law(k, d0, -stretch)
     force = -(extra + f0) * sep / dist + f0 * n0
     return force, d0 - stretch > 0, energy + f0 * (q * stretch - w) / (dist + rest)

@@ -175,7 +175,7 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
             nw = ti.Vector(WALL_NORMALS[e], dt=sc.real)
             k, d0 = model.wall_edge_k[i][e], model.wall_overlap[i][e]
             dd = nw.dot(ui)                        # moving towards the wall deepens its overlap
-            force, energy = hertz_law(k, d0, dd)
+            force, energy, _ = hertz_law(k, d0, dd)
             f -= force * nw
             pot += energy
             if ti.static(count_open):
