@@ -50,11 +50,10 @@ def scene_factory():
     return make_scene
 
 
-def solver_from(model, scene, u, theta, v=None, omega=None, steps=1, serial=False):
+def solver_from(model, scene, u, theta, v=None, omega=None, steps=1, strips=False):
     """A Solver of `model` at half its critical step with state buffer 0 at u [N, 2], theta [N] (and
-    v, omega when given)."""
-    solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=steps, serial=serial,
-                    threads=1 if serial else None)
+    v, omega when given); its launches fused (a GPU's), or `strips` (the CPU's)."""
+    solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=steps, fused=not strips)
     solver.state.u.from_numpy(np.stack([u, np.zeros_like(u)]))
     solver.state.theta.from_numpy(np.stack([theta, np.zeros_like(theta)]))
     if v is not None:

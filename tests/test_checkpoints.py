@@ -15,7 +15,8 @@ from conftest import make_scene
 from taichigran.cli import main
 from taichigran.io import checkpoint
 from taichigran.pipeline import checkpoints
-from taichigran.pipeline.run_scene import simulate
+from taichigran.pipeline.run_scene import prepare, simulate
+from taichigran.simulation.solver import Solver
 
 SCENE = """
 name = "tiny"
@@ -162,20 +163,26 @@ def test_a_killed_run_resumed_is_bit_identical(tmp_path, monkeypatch, capsys):
 
 @pytest.mark.parametrize("precision", ["f64", "f32"])
 def test_launch_grouping_does_not_change_the_traces(precision):
-    """Steps fused 4 to a launch (and those left over between two stops one to a launch) against one
-    to a launch: the same bits. The serial launch (all steps between two stops in one single-threaded
-    launch) compiles otherwise under Taichi's fast math: equal to round-off only, so a checkpoint
-    records the launch mode and a resume keeps it."""
+    """Strips on two threads and on one (the CPU's launches: all steps between two stops in one) give
+    the same bits, and so do fused launches of 4 steps (those left over between two stops one to a
+    launch) and of one (a GPU's, run here on the CPU). Fused against strips, Taichi's fast math
+    compiles the loops otherwise: equal to round-off only, so a checkpoint records the launch mode and
+    a resume keeps it."""
+    scene = make_scene(run={"precision": precision, "duration": 10e-6, "time_dispersion": "none"},
+                       output={"energy_samples": 3, "frame_interval": 0.0}, boundary={"kind": "absorbing"})
     traces = []
-    for k, threads in ((4, 2), (1, 2), (4, 1))[: 3 if precision == "f64" else 2]:   # threads = 1: serial
-        scene = make_scene(run={"precision": precision, "steps_per_launch": k, "duration": 10e-6,
-                                "time_dispersion": "none"}, output={"energy_samples": 3, "frame_interval": 0.0},
-                           boundary={"kind": "absorbing"})
+    for threads in (2, 1):
         sim = simulate(scene, threads=threads)
-        every = sim.result.steps // 3                     # steps between two stops: launches of 4, and of 1
-        assert every > 4 and every % 4 and sim.summary["model_choices"]["threads"] == threads
+        assert sim.summary["model_choices"]["threads"] == threads
         traces.append(sim.result.traces)
+    _, model, dt, dt_crit, steps, _ = prepare(scene)
+    every = steps // 3                                  # steps between two stops: launches of 4, and of 1
+    assert every > 4 and every % 4
+    for k in (4, 1):
+        solver = Solver(model, scene.source, dt=dt, steps=steps, precision=precision, steps_per_launch=k,
+                        dt_critical=dt_crit, fused=True)
+        traces.append(solver.run(energy_every=every).traces)
     peak = np.abs(traces[0]).max()
-    assert peak > 0 and np.array_equal(traces[0], traces[1])
+    assert peak > 0 and np.array_equal(traces[0], traces[1]) and np.array_equal(traces[2], traces[3])
     if precision == "f64":
         assert np.abs(traces[2] - traces[0]).max() < 1e-13 * peak

@@ -1,5 +1,5 @@
 """The kernels alone, on models small enough to check by hand: the contact forces of a 3-grain chain
-against Kn x stretch, and steps of the fused and serial passes against the NumPy reference stepper
+against Kn x stretch, and steps of the fused passes and of strips against the NumPy reference stepper
 to round-off (walls, dashpots, source, both ways of knowing the normals)."""
 import dataclasses
 
@@ -29,10 +29,10 @@ def chain(boundary="free", lattice=True, **material):
     return dataclasses.replace(model, lattice=lattice), scene
 
 
-def solver_at(model, scene, u, v=None, theta=None, steps=1, serial=False):
-    """A solver whose state is u_0 = u, v_{-1/2} = v (and theta_0 = theta)."""
-    solver = Solver(model, scene.source, dt=0.2 * 2 / model.omega_max(), steps=steps, serial=serial,
-                    threads=1 if serial else None)
+def solver_at(model, scene, u, v=None, theta=None, steps=1, strips=False, **kw):
+    """A solver whose state is u_0 = u, v_{-1/2} = v (and theta_0 = theta), its launches fused (a
+    GPU's) or `strips` (the CPU's)."""
+    solver = Solver(model, scene.source, dt=0.2 * 2 / model.omega_max(), steps=steps, fused=not strips, **kw)
     solver.state.u.from_numpy(np.stack([u, np.zeros_like(u)]))
     if v is not None:
         solver.state.v.from_numpy(v)
@@ -106,18 +106,18 @@ def reference_steps(model, scene, dt, u, v, steps):
                      u, v, record=range(steps), force=source_force(model, scene, dt))
 
 
-@pytest.mark.parametrize("boundary, lattice, serial", [("absorbing", True, False), ("rigid", False, False),
+@pytest.mark.parametrize("boundary, lattice, strips", [("absorbing", True, False), ("rigid", False, False),
                                                        ("absorbing", False, True)])
-def test_steps_are_the_reference_steppers(boundary, lattice, serial):
+def test_steps_are_the_reference_steppers(boundary, lattice, strips):
     """40 steps of the chain from a random state (the source at grain 2, firing): u, v, the trace and
     the tallies (source work and absorbed energy) equal the reference stepper's to round-off."""
     model, scene = chain(boundary, lattice)
     rng = np.random.default_rng(1)
     u, v = rng.normal(0, 1e-9, (3, 2)), rng.normal(0, 1e-3, (3, 2))
     steps = 40
-    solver = solver_at(model, scene, u, v, steps=steps, serial=serial)
-    if serial:
-        solver.serial_steps(0, steps, steps + 1)
+    solver = solver_at(model, scene, u, v, steps=steps, strips=strips)
+    if strips:
+        solver.strip_steps(0, steps, steps + 1)
     else:
         for n in range(steps):
             solver.fused_steps(n, 1)
@@ -160,16 +160,16 @@ def test_gather_is_the_stiffness_matrix_and_steps_as_the_kernels():
     assert np.max(np.abs(solver.state.displacement(30) - u_gather)) < 1e-12 * np.max(np.abs(u_ref))
 
 
-@pytest.mark.parametrize("serial, every", [(False, 3), (False, 9), (True, 7)])
-def test_energy_samples_ride_on_the_step(serial, every):
+@pytest.mark.parametrize("strips, every", [(False, 3), (False, 9), (True, 7)])
+def test_energy_samples_ride_on_the_step(strips, every):
     """The energy sample a step takes of the state before it (fused launches of 8 steps sampling
-    every 2 (asked 3: the largest divisor of 8 below) or at their first step (asked 9: 8), a serial launch
+    every 2 (asked 3: the largest divisor of 8 below) or at their first step (asked 9: 8), strips
     every 7 steps, and after the last) equals the energy pass run alone on that state, and K + P
     equals the source work less the absorbed energy (the discrete energy is exact: docs/model.md)."""
     model, scene = chain("absorbing", lattice=True, shear_stiffness=1e9)
     u, v = np.zeros((3, 2)), np.zeros((3, 2))
     steps = 60
-    solver = solver_at(model, scene, u, v, steps=steps, serial=serial)
+    solver = solver_at(model, scene, u, v, steps=steps, strips=strips)
     period = solver.sample_period(every)
     assert period == {3: 2, 9: 8, 7: 7}[every]
     result = solver.run(energy_every=every)
@@ -205,15 +205,15 @@ def test_offset_patterns_are_the_neighbour_table():
 
 def test_traces_written_by_a_parallel_loop_as_on_one_thread():
     """The GPU's way of writing the traces (a parallel loop over the receivers at the top of the
-    kernel, `Scheme.parallel_traces`), run here on the CPU: the same traces, bit for bit, as the
-    CPU's one-thread loop, for several receivers (two of them on one grain) over launches of 8 steps."""
+    kernel of fused launches, `Scheme.gpu`), run here on the CPU: the same traces, bit for bit, as
+    the one-thread loop, for several receivers (two of them on one grain) over launches of 8 steps."""
     positions = [[9.0e-3, 4.0e-3], [3.0e-3, 4.0e-3], [6.0e-3, 6.5e-3], [6.0e-3, 1.5e-3], [9.0e-3, 4.0e-3]]
     scene = make_scene(receivers=[{"position": p} for p in positions])
     model = model_mod.build_model(scene, build_packing(scene.packing, scene.material.diameter))
     traces = []
     for parallel in (False, True):
-        solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=64)
-        solver.scheme = dataclasses.replace(solver.scheme, parallel_traces=parallel)
+        solver = Solver(model, scene.source, dt=0.5 * 2 / model.omega_max(), steps=64, fused=True)
+        solver.scheme = dataclasses.replace(solver.scheme, gpu=parallel)
         traces.append(solver.run(energy_every=16).traces)
     assert traces[0].shape == (5, 64, 2) and np.max(np.abs(traces[0])) > 0
     assert np.array_equal(traces[0], traces[1])

@@ -76,18 +76,18 @@ def test_kernel_forces_of_per_contact_springs_are_minus_k_u(built):
     assert np.max(np.abs(got + means.stiffness_matrix() @ x)) > 1e-2 * np.max(np.abs(expect))
 
 
-@pytest.mark.parametrize("serial", [False, True])
-def test_steps_with_turning_grains_are_the_reference_steppers(built, serial):
-    """40 steps (fused, or serial) from a random state with the source firing: displacements,
+@pytest.mark.parametrize("strips", [False, True])
+def test_steps_with_turning_grains_are_the_reference_steppers(built, strips):
+    """40 steps (fused, or in strips) from a random state with the source firing: displacements,
     rotations and velocities as the NumPy reference stepper's on [u, theta] to 1e-12."""
     scene, model, _, _ = built
     rng = np.random.default_rng(4)
     u, theta = rng.normal(0, 1e-9, (model.n, 2)), rng.normal(0, 1e-6, model.n)
     v, omega = rng.normal(0, 1e-3, (model.n, 2)), rng.normal(0, 1.0, model.n)
     steps = 40
-    solver = solver_from(model, scene, u, theta, v, omega, steps=steps, serial=serial)
-    if serial:
-        solver.serial_steps(0, steps, steps + 1)
+    solver = solver_from(model, scene, u, theta, v, omega, steps=steps, strips=strips)
+    if strips:
+        solver.strip_steps(0, steps, steps + 1)
     else:
         for n in range(steps):
             solver.fused_steps(n, 1)

@@ -120,7 +120,7 @@ def test_a_sink_keeps_no_frames_in_memory(tmp_path):
 
     scene = scene_mod.load(_scene_file(tmp_path, 1e-6))
     packing, model, dt, dt_crit, steps, _ = prepare(scene)
-    solver = Solver(model, scene.source, dt=dt, steps=steps, dt_critical=dt_crit, serial=True)
+    solver = Solver(model, scene.source, dt=dt, steps=steps, dt_critical=dt_crit)
     result = solver.run(energy_every=steps, frame_every=steps // 4, frame_sink=Count())
     assert result.frames is None and Count.frames == 5
 

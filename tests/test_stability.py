@@ -20,7 +20,7 @@ def blows_up(dt_safety: float) -> bool:
     model = model_mod.build_model(scene, build_packing(scene.packing, D))
     dt_crit = 2 / model.omega_max()
     solver = Solver(model, scene.source, dt=dt_safety * dt_crit, steps=400, dt_critical=dt_crit,
-                    serial=True, threads=1)
+                    threads=1)
     try:
         solver.run(energy_every=10)
     except SimulationError:

@@ -78,7 +78,7 @@ def taichi_throughput(model, scene, *, precision, threads, arch="cpu", K=8, seco
     per_launch = max(1e-6, model.n * K / 1.5e8)          # rough guess to size the runs
     steps = K * max(2, int(seconds / 3 / per_launch))
     solver = Solver(model, scene.source, dt=5e-8, steps=steps, precision=precision, arch=arch,
-                    steps_per_launch=K, threads=threads, serial=threads == 1 and arch == "cpu")
+                    steps_per_launch=K, threads=threads)
     every = energy_every or steps
     solver.run(energy_every=every)
     rates = [model.n * steps / solver.run(energy_every=every).wall["time_loop"] for _ in range(3)]

@@ -57,10 +57,10 @@ def model_digest(model) -> str:
 
 
 def launches(solver) -> str:
-    """How the steps are launched. Fused launches of K steps and of one give the same bits, but the
-    serial launch does not (Taichi's fast math compiles its loop otherwise: round-off, 1e-15 of the
-    peak in f64), so a run resumes in the mode it was started in."""
-    return "serial" if solver.serial else f"parallel, {solver.K} steps fused"
+    """How the steps are launched. Fused launches of K steps and of one give the same bits, but
+    strips need not (Taichi's fast math compiles their loop otherwise: round-off, 1e-15 of the peak
+    in f64), so a run resumes in the mode it was started in."""
+    return "strips" if not solver.fused else f"parallel, {solver.K} steps fused"
 
 
 class Checkpoints:

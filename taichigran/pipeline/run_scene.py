@@ -40,14 +40,15 @@ from taichigran.progress import Progress
 from taichigran.simulation import footprint, spectrum
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
+from taichigran.simulation.strips import STRIP_GRAINS
 from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.live import LiveView
 from taichigran.viz.movie import render_run
 from taichigran.viz.viewer import write_scene_viewer
 
-# Below this many grains a second thread costs more (waking it) than it saves (docs/benchmarks.md,
-# 'Kernel launch cost').
-ONE_THREAD_BELOW = 20_000
+# Below this many grains a model is one strip (`simulation.strips`), so its steps take one thread
+# (docs/benchmarks.md, 'Strips of grains').
+ONE_THREAD_BELOW = 2 * STRIP_GRAINS
 
 
 @dataclass
@@ -148,7 +149,7 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None, show:
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
                     arch=arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
-                    dt_critical=dt_crit, serial=arch == "cpu" and threads == 1,
+                    dt_critical=dt_crit,
                     correction=TimeDispersion.of(dt, 2 / dt_crit, scene.source)
                     if scene.run.time_dispersion == "correct" else None)
     result = propagate(solver, scene, model, dt, steps, progress=progress, show=show, frames_to=frames_to,

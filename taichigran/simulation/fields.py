@@ -103,3 +103,16 @@ def _upload(array: np.ndarray, dtype, *, vector: bool = False):
         f = ti.field(dtype, shape=array.shape)
     f.from_numpy(array)
     return f
+
+
+def index_reach(model, patterns=None, rows: int = 1 << 20) -> int:
+    """The largest |j - i| over the contacts (i, j) of `model` (its `offset_patterns`, where given):
+    how far apart in memory a grain's neighbours lie (`simulation.strips`); in blocks of `rows` grains."""
+    if patterns is not None:
+        return int(np.abs(patterns[1]).max(initial=0))
+    nb, reach = model.neighbour, 0
+    for lo in range(0, model.n, rows):
+        block = nb[lo: lo + rows]
+        i = np.arange(lo, lo + len(block))[:, None]
+        reach = max(reach, int(np.abs(np.where(block >= 0, block, i) - i).max(initial=0)))
+    return reach

@@ -15,17 +15,16 @@ per-step table (the Ricker, or its pre-warped form: docs/time_dispersion.md). Fo
 grain (each contact listed from both sides), so the pass needs no atomics but for the tallies. Fusing
 force, update, dashpots and source into one pass was chosen after measuring: it moves the fewest
 bytes per grain-step (docs/benchmarks.md, 'Memory bandwidth'). The receivers' traces are written after
-the pass (`record_traces`: on one thread on the CPU, a parallel loop on a GPU): the pass then reads no
-per-grain receiver field.
+the grains' step (`record_traces`, or per strip): the pass then reads no per-grain receiver field.
 
-Energy samples ride on the step: the step after sample n computes F(u_n) anyway, so it adds each
-grain's K_{n-1/2} and P_{n-1/2} to the sums when asked (`grain_energy`), and the sample costs a
-few flops per grain instead of a second force pass.
+Energy samples ride on the step: the step after sample n computes F(u_n) anyway, so it returns each
+grain's K_{n-1/2} and P_{n-1/2} when asked (`grain_energy`), and the sample costs a few flops per
+grain instead of a second force pass.
 
-Passes: `fused_steps` (`count` steps per launch, parallel over grains), `serial_steps` (any number of
-steps in one single-threaded launch: small models, docs/benchmarks.md, 'Kernel launch cost'),
-`energy` (the staggered K and P after the last step), `forces` (the contact forces alone, for tests),
-`ricker_table` (the source table of the Ricker, once before the run).
+Passes: `fused_steps` (a GPU's: `count` steps per launch, each a parallel loop over the grains; the
+CPU's launches step the same grains in strips, `taichigran.simulation.strips`), `energy` (the staggered K and P after
+the last step), `forces` (the contact forces alone, for tests), `ricker_table` (the source table of
+the Ricker, once before the run).
 `taichigran.simulation.reference` is the same scheme in NumPy; the tests hold them equal to round-off.
 The argument objects are plain classes: `ti.data_oriented` would hook every attribute look-up, which
 Taichi makes several of per argument at each launch (tens of microseconds a launch).
@@ -42,6 +41,8 @@ from taichigran.simulation.hertz_law import hertz_law, hertz_slot
 
 LATTICE_NORMALS = tuple((math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)) for s in range(6))
 WALL_NORMALS = ((-1.0, 0.0), (0.0, -1.0), (1.0, 0.0), (0.0, 1.0))   # grain to edge: left ... top
+KIN, POT, U2, WORK, ABSORBED = range(5)     # a grain's tallies of a step (`step_grain`)
+TALLY = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,6 +64,7 @@ class Scheme:
     k_s: float                     # N/m
     dt: float                      # s
     h_m0: float                    # dt / m of grain 0 (s/kg)
+    m0: float                      # kg, mass of grain 0
     source_id: int
     frequency: float               # Hz
     delay: float                   # s
@@ -72,7 +74,8 @@ class Scheme:
     per_contact: bool = False      # springs k_n, k_t, k_g read per slot (compressed hertz packings)
     receivers: int = 0             # distinct receiver grains (trace rows)
     nonlinear: bool = False        # the Hertz law itself (per-contact packings): `hertz_slot`
-    parallel_traces: bool = False  # a GPU: the traces by a parallel loop (`record_traces`)
+    gpu: bool = False              # a GPU: the traces by a parallel loop (`record_traces`), the last
+                                   # energy sample a parallel sum (`energy`)
 
     @property
     def paired(self) -> bool:
@@ -97,11 +100,11 @@ class Scheme:
                    lattice=model.lattice and model.neighbour.shape[1] == 6, patterned=patterns is not None,
                    uniform_mass=bool(np.all(model.mass == model.mass[0])),
                    multi_source=len(model.source_ids) > 1, k_n=model.k_n, k_s=model.k_s, dt=dt,
-                   h_m0=float(dt / model.mass[0]), source_id=int(model.source_id),
+                   h_m0=float(dt / model.mass[0]), m0=float(model.mass[0]), source_id=int(model.source_id),
                    frequency=float(source.frequency), delay=float(source.delay),
                    amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g),
                    per_contact=model.per_contact, receivers=len(np.unique(model.receiver_ids)),
-                   nonlinear=model.nonlinear, parallel_traces=gpu)
+                   nonlinear=model.nonlinear, gpu=gpu)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -239,27 +242,47 @@ def source_force(sc: ti.template(), model: ti.template(), n: ti.i32):
 @ti.func
 def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
                n: ti.i32, i: ti.i32, sample: ti.template()):
-    """Step n of grain i: force, leapfrog with the mid-step dashpot, tallies; with
-    `sample`, grain i's share of the energy before the step from the force it computes anyway."""
+    """Step n of grain i: force, leapfrog with the mid-step dashpot. Returns its tallies g (f64):
+    g[KIN], g[POT], g[U2] its share of the energy before the step with `sample` (`grain_energy`, from
+    the force it computes anyway; zeros without), g[WORK] dt v_mid . F_src, g[ABSORBED] dt c v_mid^2."""
     b = n % 2
     f, tau, _ = contact_force(sc, model, state, record, b, i, True)
+    g = ti.Vector([0.0] * TALLY, ti.f64)
     if ti.static(sample):
-        grain_energy(sc, model, state, record, b, i, f, tau)
+        e = grain_energy(sc, model, state, b, i, f, tau)
+        g[KIN], g[POT], g[U2] = e[0], e[1], e[2]
     v_old = state.v[i]
     v_new, fs = new_velocity(sc, model, state, n, i, f)
     v_mid = 0.5 * (v_old + v_new)
     if ti.static(sc.damped):
-        ci = model.damping[i]
-        if ci[0] + ci[1] > 0:
-            record.absorbed[None] += ti.cast(sc.dt * (ci * v_mid * v_mid).sum(), ti.f64)
+        g[ABSORBED] = ti.cast(sc.dt * (model.damping[i] * v_mid * v_mid).sum(), ti.f64)
     if is_source(sc, model, i):
-        record.source_work[None] += ti.cast(sc.dt * v_mid.dot(fs), ti.f64)
+        g[WORK] = ti.cast(sc.dt * v_mid.dot(fs), ti.f64)
     state.v[i] = v_new
     state.u[1 - b, i] = state.u[b, i] + sc.dt * v_new
     if ti.static(sc.rotation):
         w_new = state.omega[i] + model.h_i[i] * tau
         state.omega[i] = w_new
         state.theta[1 - b, i] = state.theta[b, i] + sc.dt * w_new
+    return g
+
+
+@ti.func
+def add_tallies(record: ti.template(), g, sample: ti.template()):
+    """A grain's tallies g (`step_grain`) into the record's running sums, from a parallel loop (Taichi
+    keeps a sum of a 0-D field per thread); with `sample`, its energy into the sample's sums and
+    |u| into the largest seen."""
+    record.source_work[None] += g[WORK]
+    record.absorbed[None] += g[ABSORBED]
+    if ti.static(sample):
+        add_energy(record, g)
+
+
+@ti.func
+def add_energy(record: ti.template(), e):
+    record.kinetic[None] += e[KIN]
+    record.potential[None] += e[POT]
+    ti.atomic_max(record.max_displacement[None], ti.sqrt(e[U2]))
 
 
 @ti.func
@@ -284,28 +307,28 @@ def new_velocity(sc: ti.template(), model: ti.template(), state: ti.template(), 
 def record_traces(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(), n: ti.i32,
                   rows: ti.i32):
     """trace[r, n] = v_{n+1/2} of receiver grains r < rows, after step n: out of the grains' pass, which
-    so reads no receiver field (the solver forms the mid-step mean, `Solver._result`). On the CPU
-    called inside a branch or a serial loop, so it runs on one thread, not as a parallel task of its
-    own (a task costs more than a few hundred receivers); on a GPU called at the top of the kernel, a
+    so reads no receiver field (the solver forms the mid-step mean, `Solver._result`). Fused launches
+    on the CPU (tests) call it inside a branch, so it runs on one thread, not as a parallel task of
+    its own (a task costs more than a few hundred receivers); on a GPU at the top of the kernel, a
     parallel loop (one GPU thread would walk thousands of receivers a step)."""
     for r in range(rows):
         record.trace[r, n] = state.v[model.receiver_grain[r]]
 
 
 @ti.func
-def grain_energy(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
-                 b: ti.i32, i: ti.i32, f, tau):
-    """Grain i's K_{n-1/2} = 1/2 m v_{n-1/2}^2 and P_{n-1/2} = -1/2 u_{n-1} . F(u_n) (J), u_{n-1} =
-    u_n - dt v_{n-1/2}, added to the running sums; and |u_n| (m) to the largest seen."""
-    vi = state.v[i]
-    record.kinetic[None] += ti.cast(0.5 * model.mass[i] * vi.dot(vi), ti.f64)
-    record.potential[None] += ti.cast(-0.5 * (state.u[b, i] - sc.dt * vi).dot(f), ti.f64)
+def grain_energy(sc: ti.template(), model: ti.template(), state: ti.template(), b: ti.i32, i: ti.i32, f, tau):
+    """Grain i's K_{n-1/2} = 1/2 m v_{n-1/2}^2, P_{n-1/2} = -1/2 u_{n-1} . F(u_n) (J), u_{n-1} =
+    u_n - dt v_{n-1/2}, and |u_n|^2 (m^2), as (K, P, |u|^2) in f64 for the caller to sum."""
+    vi, ui = state.v[i], state.u[b, i]
+    m = ti.cast(sc.m0, sc.real)
+    if ti.static(not sc.uniform_mass):
+        m = model.mass[i]
+    kin = ti.cast(0.5 * m * vi.dot(vi), ti.f64)
+    pot = ti.cast(-0.5 * (ui - sc.dt * vi).dot(f), ti.f64)
     if ti.static(sc.rotation):
-        kin_rot = 0.5 * model.inertia[i] * state.omega[i] * state.omega[i]
-        record.kinetic[None] += ti.cast(kin_rot, ti.f64)
-        pot_rot = -0.5 * (state.theta[b, i] - sc.dt * state.omega[i]) * tau
-        record.potential[None] += ti.cast(pot_rot, ti.f64)
-    ti.atomic_max(record.max_displacement[None], ti.cast(state.u[b, i].norm(), ti.f64))
+        kin += ti.cast(0.5 * model.inertia[i] * state.omega[i] * state.omega[i], ti.f64)
+        pot += ti.cast(-0.5 * (state.theta[b, i] - sc.dt * state.omega[i]) * tau, ti.f64)
+    return ti.Vector([kin, pot, ti.cast(ui.dot(ui), ti.f64)], ti.f64)
 
 
 @ti.func
@@ -314,16 +337,15 @@ def hertz_energy(sc: ti.template(), model: ti.template(), state: ti.template(), 
     """With the nonlinear Hertz law, grain i's K_{n-1/2} and P_{n-1/2} = (U(u_{n-1}) + U(u_n)) / 2 (J),
     its share of the contacts' own potential at the two states the buffers hold (a pass of its own
     before the step, which overwrites them): the leapfrog's energy to O(dt^2), as the law has no exact
-    discrete one; and |u_n| (m) to the largest seen."""
-    vi = state.v[i]
+    discrete one; and |u_n|^2 (m^2); as (K, P, |u|^2) in f64 for the caller to sum."""
+    vi, ui = state.v[i], state.u[b, i]
     _, _, pot_now = contact_force(sc, model, state, record, b, i, False)
     _, _, pot_before = contact_force(sc, model, state, record, 1 - b, i, False)
     kin = 0.5 * model.mass[i] * vi.dot(vi)
     if ti.static(sc.rotation):
         kin += 0.5 * model.inertia[i] * state.omega[i] * state.omega[i]
-    record.kinetic[None] += ti.cast(kin, ti.f64)
-    record.potential[None] += ti.cast(0.5 * (pot_now + pot_before), ti.f64)
-    ti.atomic_max(record.max_displacement[None], ti.cast(state.u[b, i].norm(), ti.f64))
+    return ti.Vector([ti.cast(kin, ti.f64), ti.cast(0.5 * (pot_now + pot_before), ti.f64),
+                      ti.cast(ui.dot(ui), ti.f64)], ti.f64)
 
 
 @ti.func
@@ -348,49 +370,27 @@ def end_sample(record: ti.template(), s: ti.i32):
 @ti.kernel
 def fused_steps(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
                 n0: ti.i32, count: ti.template(), period: ti.template(), s: ti.i32, grains: ti.i32):
-    """Steps n0 ... n0 + count - 1, one parallel loop over the grains each. With `period` > 0, steps
-    n0 + k for k a multiple of `period` also take energy samples s, s + 1, ... (of the state before
-    them). `grains`: sc.n (0: compile only)."""
+    """Steps n0 ... n0 + count - 1, one parallel loop over the grains each (a GPU's launches). With
+    `period` > 0, steps n0 + k for k a multiple of `period` also take energy samples s, s + 1, ...
+    (of the state before them). `grains`: sc.n (0: compile only)."""
     for k in ti.static(range(count)):
         if ti.static(k in range(0, count * (period > 0), max(period, 1))):     # a sample step
             begin_sample(record, s + k // period)
             if ti.static(sc.nonlinear):        # the energy first, from both buffers (`hertz_energy`)
                 for i in range(grains):
-                    hertz_energy(sc, model, state, record, (n0 + k) % 2, i)
+                    add_energy(record, hertz_energy(sc, model, state, record, (n0 + k) % 2, i))
             for i in range(grains):
-                step_grain(sc, model, state, record, n0 + k, i, ti.static(not sc.nonlinear))
+                add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, ti.static(not sc.nonlinear)),
+                            ti.static(not sc.nonlinear))
             end_sample(record, s + k // period)
         else:
             for i in range(grains):
-                step_grain(sc, model, state, record, n0 + k, i, False)
-        if ti.static(sc.parallel_traces):
+                add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, False), False)
+        if ti.static(sc.gpu):
             record_traces(sc, model, state, record, n0 + k, sc.receivers * ti.min(grains, 1))
         else:
             if grains > 0:
                 record_traces(sc, model, state, record, n0 + k, sc.receivers)
-
-
-@ti.kernel
-def serial_steps(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
-                 n0: ti.i32, every: ti.i32, count: ti.i32):
-    """`count` steps in one launch on one thread, energy sample n // every at each step n that
-    `every` divides: small models, where launching a parallel task per step would cost more than
-    the step itself (docs/benchmarks.md, 'Kernel launch cost')."""
-    ti.loop_config(serialize=True)
-    for k in range(count):
-        n = n0 + k
-        if n % every == 0:
-            begin_sample(record, n // every)
-            if ti.static(sc.nonlinear):
-                for i in range(sc.n):
-                    hertz_energy(sc, model, state, record, n % 2, i)
-            for i in range(sc.n):
-                step_grain(sc, model, state, record, n, i, ti.static(not sc.nonlinear))
-            end_sample(record, n // every)
-        else:
-            for i in range(sc.n):
-                step_grain(sc, model, state, record, n, i, False)
-        record_traces(sc, model, state, record, n, sc.receivers)
 
 
 @ti.kernel
@@ -406,15 +406,16 @@ def energy(sc: ti.template(), model: ti.template(), state: ti.template(), record
            n_done: ti.i32, s: ti.i32, grains: ti.i32):
     """Energy sample s, K_{n-1/2} and P_{n-1/2} after n_done steps (J), without stepping: the last
     sample of a run (the others come from the step that follows them, `grain_energy`). `grains`:
-    sc.n (0: compile only)."""
+    sc.n (0: compile only). On the CPU one thread, in grain order: the same sums whatever the threads."""
     begin_sample(record, s)
     b = n_done % 2
+    ti.loop_config(serialize=not sc.gpu)
     for i in range(grains):
         if ti.static(sc.nonlinear):
-            hertz_energy(sc, model, state, record, b, i)
+            add_energy(record, hertz_energy(sc, model, state, record, b, i))
         else:
             f, tau, _ = contact_force(sc, model, state, record, b, i, False)
-            grain_energy(sc, model, state, record, b, i, f, tau)
+            add_energy(record, grain_energy(sc, model, state, b, i, f, tau))
     end_sample(record, s)
 
 

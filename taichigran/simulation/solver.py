@@ -22,9 +22,10 @@ import taichi as ti
 from taichigran.backend import CPU_ARCHS, init_taichi
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
-from taichigran.simulation.fields import ModelFields, offset_patterns
+from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns
 from taichigran.simulation.kernels import Scheme
 from taichigran.simulation.state import Record, Snapshot, State
+from taichigran.simulation.strips import Strips, strip_steps
 
 CHECKS = 64                            # blow-up checks (and energy read-backs) a run, at most
 CHECK_GRAIN_STEPS = 10_000_000         # and at least this many grain-steps apart (some 0.1 s of stepping)
@@ -53,12 +54,15 @@ class Solver:
 
     def __init__(self, model, source, *, dt: float, steps: int, precision: str = "f64",
                  arch: str = "cpu", steps_per_launch: int = 8, threads: "int | None" = None,
-                 dt_critical: "float | None" = None, serial: bool = False, correction=None):
+                 dt_critical: "float | None" = None, fused: "bool | None" = None, correction=None,
+                 strip_width: "int | None" = None):
         t0 = time.perf_counter()
         self.arch = init_taichi(arch, precision, threads)
         self.model, self.source, self.dt, self.steps = model, source, dt, steps
         self.dt_critical = dt_critical
-        self.serial = serial           # all steps between two stops in one single-threaded launch
+        # launches of K steps, each a parallel loop over the grains (a GPU's); else (the CPU's) all
+        # steps between two stops in one launch, strips of grains handed to the threads (`Strips`)
+        self.fused = self.arch not in CPU_ARCHS if fused is None else fused
         self.precision, self.threads = precision, threads
         self.K = steps_per_launch
         patterns = offset_patterns(model)
@@ -67,6 +71,10 @@ class Solver:
         self.state = State(model.n, self.scheme.real, model.rotation,
                            slip_slots=self.scheme.slots if self.scheme.nonlinear and model.rotation else 0)
         self.fields = ModelFields(model, self.scheme, patterns)
+        if not self.fused:
+            workers = threads or ti.lang.impl.current_cfg().cpu_max_num_threads
+            self.strips = Strips(model.n, index_reach(model, patterns), self.fields.receiver_grains,
+                                 workers, width=strip_width, single=self.scheme.nonlinear)
         self.correction = correction
         self.stepped = steps + (correction.extra_steps if correction else 0)
         self.record = Record(len(self.fields.receiver_grains), self.stepped, self.scheme.real)
@@ -82,10 +90,10 @@ class Solver:
         n0, n0 + period, ... of it also take their energy samples (n0 // every, ...)."""
         self._launch(kernels.fused_steps, (count, period), n0, count, period, n0 // every, self.model.n)
 
-    def serial_steps(self, n0: int, count: int, every: int):
-        """Steps n0 ... n0 + count - 1 in one single-threaded launch, sampling the energy where
-        `every` divides the step."""
-        self._launch(kernels.serial_steps, (), n0, every, count)
+    def strip_steps(self, n0: int, count: int, every: int):
+        """Steps n0 ... n0 + count - 1 in one launch of strips, sampling the energy where `every`
+        divides the step."""
+        self._launch(strip_steps, (), n0, every, count)
 
     def energy(self, n_done: int, s: int):
         """Energy sample s after n_done steps, with no step to carry it (the last one)."""
@@ -95,7 +103,8 @@ class Solver:
         """Launch a pass on this solver's fields. The first launch of a variant (its compile-time
         arguments) is preceded by one that does no work (no grains, or no steps): it compiles the
         pass, or loads it from the offline cache, timed apart from the loop (`first_launches`)."""
-        args = (self.scheme, self.fields, self.state, self.record, *args)
+        args = (self.scheme, self.fields, self.state, self.record,
+                *((self.strips,) if kernel is strip_steps else ()), *args)
         key = (kernel.__name__, *variant)
         if key not in self._first_launch:
             t = time.perf_counter()
@@ -151,11 +160,11 @@ class Solver:
         return self._result(series, frames if frame_every and frame_sink is None else None, wall)
 
     def sample_period(self, energy_every: int) -> int:
-        """Steps between energy samples: `energy_every` in a serial launch; in launches of K steps, a
-        divisor of K below K and a multiple of K above (the nearest below `energy_every`: at most
+        """Steps between energy samples: `energy_every` in a launch of strips; in launches of K steps,
+        a divisor of K below K and a multiple of K above (the nearest below `energy_every`: at most
         twice the samples asked), so that every launch samples at fixed places in it."""
         every = max(energy_every, 1)
-        if self.serial:
+        if not self.fused:
             return every
         if every >= self.K:
             return every - every % self.K
@@ -181,10 +190,10 @@ class Solver:
         return time.perf_counter() - t
 
     def _advance(self, n: int, stop: int, every: int) -> int:
-        """Steps n ... stop - 1: one serial launch, or launches of K steps and then single steps, each
-        taking the energy samples that fall in it (every < K divides K: `sample_period`)."""
-        if self.serial and stop > n:
-            self.serial_steps(n, stop - n, every)
+        """Steps n ... stop - 1: one launch of strips, or launches of K steps and then single steps,
+        each taking the energy samples that fall in it (every < K divides K: `sample_period`)."""
+        if not self.fused and stop > n:
+            self.strip_steps(n, stop - n, every)
             return stop
         while n < stop:
             to_sample = -n % every                          # steps to the next sample step

@@ -120,3 +120,4 @@ class Record:
 
     def load(self, arrays: dict):
         _load(self, arrays, cut={"trace"})
+

@@ -1,0 +1,134 @@
+"""The CPU's launches: all the steps between two stops in one launch, the grains in strips of
+consecutive indices that the threads take step by step (docs/benchmarks.md, 'Strips of grains').
+
+Taichi's CPU pool runs each parallel loop as a job whose end the host waits for, so fused launches
+(`kernels.fused_steps`, a GPU's) wake the workers and the host once a step: on this 2-core machine
+that cost more than a step of 1e5 grains. Here a launch is one task a worker; the items (step n,
+strip s) are taken in order from a counter, and (n, s) starts once strips s - 1, s, s + 1 have done
+step n - 1, which covers what it reads (the neighbours' u_n) and what it overwrites (the buffer of
+u_{n-1} they read). A worker waits only on items taken before its own, by running workers: no
+deadlock, and one worker steps in order. Every sum has one order (grains within a strip, then strips),
+whatever the thread count.
+"""
+# no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
+
+import numpy as np
+import taichi as ti
+
+from taichigran.simulation.kernels import ABSORBED, KIN, POT, TALLY, U2, WORK, hertz_energy, step_grain
+
+STRIP_GRAINS = 2048        # least grains a strip (`Strips`): a step of it outlasts the items' hand-over
+MOST_STRIPS = 64
+TASK = 512                 # the CPU backend's smallest task of a parallel loop (iterations): one a worker
+
+
+class Strips:
+    """The grains in `count` strips of `width` consecutive indices, for `strip_steps`, the CPU's
+    launches: wide enough that a grain's neighbours lie in its own strip or the next ones (`reach`, the
+    largest |j - i| of a contact), and a strip of at least STRIP_GRAINS grains where there are enough.
+    `workers` tasks (at most one a strip) take the items (step, strip) in turn; `rows` [count + 1]
+    i32: strip t's receivers are the trace rows rows[t] ... rows[t + 1] - 1 (`receiver_grains`,
+    sorted); `single`: one strip
+    (the nonlinear Hertz law, whose energy reads both buffers of the neighbours before the step).
+    The scheduling's fields: claim [1] (items taken), done [count] (each strip's last step done),
+    summed [count] (its last energy sample added), tally [count] vec2 f64 (its source work and
+    absorbed energy in this launch, J)."""
+
+    def __init__(self, n: int, reach: int, receiver_grains: np.ndarray, workers: int,
+                 width: "int | None" = None, single: bool = False):
+        if single:
+            width = n
+        elif width is None:
+            width = -(-n // max(1, min(MOST_STRIPS, n // STRIP_GRAINS)))
+        self.width = max(int(width), int(reach), 1)
+        self.count = -(-n // self.width)
+        self.workers = max(min(int(workers), self.count), 1)     # one strip: one worker
+        starts = np.append(np.arange(self.count) * self.width, n)
+        self.rows = ti.field(ti.i32, shape=self.count + 1)
+        self.rows.from_numpy(np.searchsorted(receiver_grains, starts).astype(np.int32))
+        self.claim = ti.field(ti.i32, shape=1)
+        self.done = ti.field(ti.i32, shape=self.count)
+        self.summed = ti.field(ti.i32, shape=self.count)
+        self.tally = ti.Vector.field(2, ti.f64, shape=self.count)
+
+
+@ti.kernel
+def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+                strips: ti.template(), n0: ti.i32, every: ti.i32, count: ti.i32):
+    """Steps n0 ... n0 + count - 1 on the CPU in one launch, an energy sample at each step n that
+    `every` divides: the grains in strips (`Strips`), each step of each strip an item that
+    `strips.workers` tasks take in turn, (n, s) once strips s - 1, s, s + 1 have done step n - 1."""
+    ti.loop_config(serialize=True)
+    for t in range(strips.count):
+        strips.done[t] = n0 - 1
+        strips.summed[t] = n0 - 1
+        strips.tally[t] = ti.Vector([0.0, 0.0], ti.f64)
+    strips.claim[0] = 0
+    for w in range(strips.workers * TASK):     # one task a worker (the backend's least: TASK)
+        while w % TASK == 0:
+            item = ti.atomic_add(strips.claim[0], 1)
+            if item >= count * strips.count:
+                break
+            n, t = n0 + item // strips.count, item % strips.count
+            for near in range(ti.max(t - 1, 0), ti.min(t + 2, strips.count)):
+                while ti.atomic_add(strips.done[near], 0) < n - 1:      # spin: its last step done
+                    pass
+            strip_step(sc, model, state, record, strips, n, t, every)
+            ti.atomic_add(strips.done[t], 1)
+    ti.loop_config(serialize=True)
+    for t in range(strips.count):              # the strips' tallies, in strip order
+        record.source_work[None] += strips.tally[t][0]
+        record.absorbed[None] += strips.tally[t][1]
+
+
+@ti.func
+def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
+               strips: ti.template(), n: ti.i32, t: ti.i32, every: ti.i32):
+    """Step n of strip t's grains, summed in registers; its receivers' traces; its share of energy
+    sample n // every (if `every` divides n) added after strip t - 1's, so the sums do not depend on
+    which worker took which strip."""
+    lo, hi = t * strips.width, ti.min((t + 1) * strips.width, sc.n)
+    g = ti.Vector([0.0] * TALLY, ti.f64)
+    if n % every == 0:
+        u2 = ti.cast(0.0, ti.f64)
+        if ti.static(sc.nonlinear):            # one strip (`Strips`): the energy first, from both buffers
+            for i in range(lo, hi):
+                e = hertz_energy(sc, model, state, record, n % 2, i)
+                g[KIN] += e[0]
+                g[POT] += e[1]
+                u2 = ti.max(u2, e[2])
+        for i in range(lo, hi):
+            gi = step_grain(sc, model, state, record, n, i, ti.static(not sc.nonlinear))
+            u2 = ti.max(u2, gi[U2])
+            g += gi
+        g[U2] = u2
+        strip_sample(record, strips, n, t, n // every, g)
+    else:
+        for i in range(lo, hi):
+            g += step_grain(sc, model, state, record, n, i, False)
+    strips.tally[t][0] += g[WORK]
+    strips.tally[t][1] += g[ABSORBED]
+    for r in range(strips.rows[t], strips.rows[t + 1]):
+        record.trace[r, n] = state.v[model.receiver_grain[r]]
+
+
+@ti.func
+def strip_sample(record: ti.template(), strips: ti.template(), n: ti.i32, t: ti.i32, s: ti.i32, g):
+    """Strip t's energy g at step n (and its tallies before the step) into sample s, once strip t - 1
+    has put in its own: the first strip starts the sample from the launch's tallies."""
+    if t > 0:
+        while ti.atomic_add(strips.summed[t - 1], 0) < n:
+            pass
+    before = strips.tally[t]
+    if t == 0:
+        record.series[s, 0] = g[KIN]
+        record.series[s, 1] = g[POT]
+        record.series[s, 2] = record.source_work[None] + before[0]
+        record.series[s, 3] = record.absorbed[None] + before[1]
+    else:
+        record.series[s, 0] += g[KIN]
+        record.series[s, 1] += g[POT]
+        record.series[s, 2] += before[0]
+        record.series[s, 3] += before[1]
+    ti.atomic_max(record.max_displacement[None], ti.sqrt(g[U2]))
+    ti.atomic_max(strips.summed[t], n)

@@ -1,0 +1,66 @@
+"""The CPU's launches (`simulation.strips`): strips of grains handed to the threads
+step by step give the traces of launches that step every grain at once, and energy sums that do not
+depend on the thread count."""
+import numpy as np
+import pytest
+from conftest import make_scene
+
+from taichigran.geometry.build import build_packing
+from taichigran.simulation import model as model_mod
+from taichigran.simulation.fields import index_reach
+from taichigran.simulation.solver import Solver
+from taichigran.simulation.strips import STRIP_GRAINS
+
+RECEIVERS = [{"position": [x, y]} for x in (1.5e-3, 6e-3, 10.5e-3) for y in (1.5e-3, 6.5e-3)]
+TALL = [{"position": [x, y]} for x in (2e-3, 6e-3) for y in (4e-3, 12e-3, 20e-3, 28e-3)]
+
+
+def run(model, scene, **kw):
+    """The run's traces, energy series and tallies, and its strips (None: fused)."""
+    dt = 0.8 * 2 / model.omega_max()
+    solver = Solver(model, scene.source, dt=dt, steps=150, precision="f64", dt_critical=2 / model.omega_max(), **kw)
+    result = solver.run(energy_every=8)              # a multiple of the fused K: the same samples
+    return result, solver.record.read(), getattr(solver, "strips", None)
+
+
+@pytest.mark.parametrize("kind", ["hexagonal", "random"])
+def test_strips_step_as_the_fused_launches_whatever_the_threads(kind):
+    """A damped box (a lattice: offset patterns; a random packing: the neighbour table) in strips one
+    reach wide, on two threads and on one, against fused launches of 8 steps: traces, energy series
+    and tallies (source work, absorbed energy) equal to round-off, and between the thread counts the
+    same bits, energies included (the strips add their sums in strip order)."""
+    packing = {"kind": kind, "width": 8e-3, "height": 32e-3}      # rows along x: a short reach
+    if kind == "random":
+        packing.update(radius_spread=0.2, target_porosity=0.15)
+    scene = make_scene(packing=packing, boundary={"kind": "absorbing"}, receivers=TALL)
+    model = model_mod.build_model(scene, build_packing(scene.packing, scene.material.diameter))
+    reach = index_reach(model)
+    assert 0 < reach < model.n / 6
+    two, tally_two, strips = run(model, scene, threads=2, strip_width=reach)
+    assert strips.count >= 6 and strips.workers == 2 and strips.width == reach
+    rows = strips.rows.to_numpy()
+    assert len(np.unique(rows)) > 3                      # the receivers lie in several strips
+    one, tally_one, _ = run(model, scene, threads=1, strip_width=reach)
+    fused, tally_fused, _ = run(model, scene, fused=True)
+    assert np.array_equal(two.traces, one.traces)
+    for key in ("kinetic", "potential", "source_work", "absorbed"):
+        assert np.array_equal(two.energy[key], one.energy[key]), key
+        scale = np.abs(fused.energy[key]).max()
+        assert scale > 0 and np.abs(two.energy[key] - fused.energy[key]).max() < 1e-12 * scale, key
+    assert tally_two == tally_one
+    for key in ("source_work", "absorbed", "max_displacement"):
+        assert tally_two[key] == pytest.approx(tally_fused[key], rel=1e-12) and tally_fused[key] > 0, key
+    peak = np.abs(fused.traces).max()
+    assert peak > 0 and np.abs(two.traces - fused.traces).max() < 1e-12 * peak
+
+
+def test_strips_are_a_reach_wide_at_least():
+    """A grain's neighbours lie in its strip or the next ones: no strip is narrower than the reach,
+    however narrow asked, and the default strips hold STRIP_GRAINS grains or more."""
+    scene = make_scene(packing={"width": 45e-3, "height": 45e-3}, receivers=RECEIVERS)
+    model = model_mod.build_model(scene, build_packing(scene.packing, scene.material.diameter))
+    reach = index_reach(model)
+    solver = Solver(model, scene.source, dt=1e-8, steps=1, strip_width=1)
+    assert solver.strips.width == reach and solver.strips.count == -(-model.n // reach)
+    default = Solver(model, scene.source, dt=1e-8, steps=1).strips
+    assert default.width >= STRIP_GRAINS and default.count == -(-model.n // default.width) > 1
