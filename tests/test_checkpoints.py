@@ -15,7 +15,7 @@ from conftest import make_scene
 from taichigran.cli import main
 from taichigran.io import checkpoint
 from taichigran.pipeline import checkpoints
-from taichigran.pipeline.run_scene import prepare, simulate
+from taichigran.pipeline.run_scene import prepare
 from taichigran.simulation.solver import Solver
 
 SCENE = """
@@ -170,14 +170,15 @@ def test_launch_grouping_does_not_change_the_traces(precision):
     a resume keeps it."""
     scene = make_scene(run={"precision": precision, "duration": 10e-6, "time_dispersion": "none"},
                        output={"energy_samples": 3, "frame_interval": 0.0}, boundary={"kind": "absorbing"})
-    traces = []
-    for threads in (2, 1):
-        sim = simulate(scene, threads=threads)
-        assert sim.summary["model_choices"]["threads"] == threads
-        traces.append(sim.result.traces)
     _, model, dt, dt_crit, steps, _ = prepare(scene)
     every = steps // 3                                  # steps between two stops: launches of 4, and of 1
     assert every > 4 and every % 4
+    traces = []
+    for threads in (2, 1):                              # strips a reach wide: several
+        solver = Solver(model, scene.source, dt=dt, steps=steps, precision=precision, threads=threads,
+                        dt_critical=dt_crit, strip_width=1)
+        assert solver.strips.count > 4 and solver.strips.workers == threads
+        traces.append(solver.run(energy_every=every).traces)
     for k in (4, 1):
         solver = Solver(model, scene.source, dt=dt, steps=steps, precision=precision, steps_per_launch=k,
                         dt_critical=dt_crit, fused=True)

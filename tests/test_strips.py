@@ -6,6 +6,7 @@ import pytest
 from conftest import make_scene
 
 from taichigran.geometry.build import build_packing
+from taichigran.pipeline.run_scene import prepare
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.fields import index_reach
 from taichigran.simulation.solver import Solver
@@ -64,3 +65,28 @@ def test_strips_are_a_reach_wide_at_least():
     assert solver.strips.width == reach and solver.strips.count == -(-model.n // reach)
     default = Solver(model, scene.source, dt=1e-8, steps=1).strips
     assert default.width >= STRIP_GRAINS and default.count == -(-model.n // default.width) > 1
+
+
+def test_strips_with_turning_grains_open_contacts_and_realisations():
+    """Shear springs (theta, omega), the contact law with contacts opening, rigid walls and two
+    realisations side by side, in strips one reach wide on two threads: traces as the fused
+    launches' to round-off, the contact-steps spent open the same count, two threads and one the
+    same bits."""
+    material = {"shear_stiffness": 1e9, "contact_law": "contact", "initial_overlap": 1e-11}
+    scene = make_scene(packing={"width": 8e-3, "height": 16e-3}, material=material,
+                       source={"amplitude": 5.0, "position": [4e-3, 4e-3]}, receivers=TALL[:2] + TALL[4:6],
+                       run={"realisations": 2, "time_dispersion": "none"})
+    model = prepare(scene)[1]                            # the realisations side by side
+    assert model.rotation and model.contact_law == "contact" and len(model.source_ids) == 2
+    reach = index_reach(model)
+    two, tally_two, strips = run(model, scene, threads=2, strip_width=reach)
+    one, tally_one, _ = run(model, scene, threads=1, strip_width=reach)
+    fused, tally_fused, _ = run(model, scene, fused=True)
+    assert strips.count >= 4
+    assert np.array_equal(two.traces, one.traces) and tally_two == tally_one
+    assert tally_two["open_contact_steps"] == tally_fused["open_contact_steps"] > 0
+    peak = np.abs(fused.traces).max()
+    assert peak > 0 and np.abs(two.traces - fused.traces).max() < 1e-12 * peak
+    for key in ("kinetic", "potential"):
+        assert np.array_equal(two.energy[key], one.energy[key])
+        assert np.abs(two.energy[key] - fused.energy[key]).max() < 1e-12 * np.abs(fused.energy[key]).max()

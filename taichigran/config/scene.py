@@ -109,7 +109,7 @@ class Run:
     dt_safety: float | None = None     # of the critical step; default DT_SAFETY_DEFAULT (by scene)
     precision: str = "f64"
     arch: str = "cpu"
-    steps_per_launch: int = 8          # time steps fused into one kernel launch
+    steps_per_launch: int = 8          # time steps fused into one kernel launch on a GPU (the CPU: strips)
     realisations: int = 1              # independent packings (seed, seed + 1, ...) run together
     time_step: float | None = None     # s; a fixed step instead of dt_safety x the critical step
     time_dispersion: str | None = None  # correct: exact transforms around the run (docs/time_dispersion.md),

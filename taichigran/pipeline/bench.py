@@ -71,10 +71,11 @@ def square_lattice(n, **kw):
 
 def taichi_throughput(model, scene, *, precision, threads, arch="cpu", K=8, seconds=1.0,
                       energy_every=0) -> float:
-    """Grain-steps/s of the step as `Solver.run` advances it (on the CPU in strips, all steps between
-    two stops in one launch, on `threads` threads (None: all), as `simulate` does; on a GPU launches of
-    K fused steps), median of three timed runs after one that compiles the passes. `energy_every`: steps between energy samples, as a scene
-    takes them (`scene_sample_period`; 0: only the last, the bare step)."""
+    """Grain-steps/s of the step as `Solver.run` advances it (on the CPU in strips, all steps
+    between two stops in one launch, on `threads` threads (None: all), as `simulate` does; on a GPU
+    launches of K fused steps), median of three timed runs after one that compiles the passes.
+    `energy_every`: steps between energy samples, as a scene takes them (`scene_sample_period`; 0:
+    only the last, the bare step)."""
     per_launch = max(1e-6, model.n * K / 1.5e8)          # rough guess to size the runs
     steps = K * max(2, int(seconds / 3 / per_launch))
     solver = Solver(model, scene.source, dt=5e-8, steps=steps, precision=precision, arch=arch,

@@ -41,8 +41,8 @@ from taichigran.simulation.hertz_law import hertz_law, hertz_slot
 
 LATTICE_NORMALS = tuple((math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)) for s in range(6))
 WALL_NORMALS = ((-1.0, 0.0), (0.0, -1.0), (1.0, 0.0), (0.0, 1.0))   # grain to edge: left ... top
-KIN, POT, U2, WORK, ABSORBED = range(5)     # a grain's tallies of a step (`step_grain`)
-TALLY = 5
+KIN, POT, U2, WORK, ABSORBED, OPEN = range(6)     # a grain's tallies of a step (`step_grain`)
+TALLY = 6
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,6 +120,7 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
     f = ti.Vector([0.0, 0.0], dt=sc.real)
     tau = ti.cast(0.0, sc.real)
     pot = ti.cast(0.0, sc.real)
+    opened = 0.0                               # contacts found open (counted with `count_open`)
     if ti.static(sc.paired):
         f = sc.k_n * paired_normal_force(sc, model, state, b, i, ui)
     for s in ti.static(range(sc.slots if sc.per_slot else 0)):     # empty slots: j = i, n0 = 0
@@ -137,7 +138,7 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
             pot += 0.5 * ph                    # each contact sits in both grains' tables
             if ti.static(count_open):
                 if not closed and j > i:
-                    ti.atomic_add(record.open_contact_steps[None], 1.0)
+                    opened += 1.0
         elif ti.static(not sc.paired):
             stretch = n0.dot(du)
             if ti.static(sc.contact_law):
@@ -145,7 +146,7 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
                     stretch = model.overlap[i, s]
                     if ti.static(count_open):
                         if j > i:              # each contact once (it sits in both grains' tables)
-                            ti.atomic_add(record.open_contact_steps[None], 1.0)
+                            opened += 1.0
             if ti.static(sc.per_contact):
                 f += model.springs[i, s][0] * stretch * n0
             else:
@@ -186,7 +187,7 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
             pot += energy
             if ti.static(count_open):
                 if k > 0 and d0 + dd <= 0:
-                    ti.atomic_add(record.open_contact_steps[None], 1.0)
+                    opened += 1.0
     if ti.static(sc.walls and sc.contact_law):     # walls are contacts: they push, never pull
         for e in ti.static(range(4)):
             nw = ti.Vector(WALL_NORMALS[e], dt=sc.real)
@@ -194,9 +195,9 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
             if k > 0 and gap > model.wall_overlap[i][e]:
                 gap = model.wall_overlap[i][e]
                 if ti.static(count_open):
-                    ti.atomic_add(record.open_contact_steps[None], 1.0)
+                    opened += 1.0
             f += k * gap * nw
-    return f, tau, pot
+    return f, tau, pot, opened
 
 
 @ti.func
@@ -244,10 +245,12 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
                n: ti.i32, i: ti.i32, sample: ti.template()):
     """Step n of grain i: force, leapfrog with the mid-step dashpot. Returns its tallies g (f64):
     g[KIN], g[POT], g[U2] its share of the energy before the step with `sample` (`grain_energy`, from
-    the force it computes anyway; zeros without), g[WORK] dt v_mid . F_src, g[ABSORBED] dt c v_mid^2."""
+    the force it computes anyway; zeros without), g[WORK] dt v_mid . F_src, g[ABSORBED] dt c v_mid^2,
+    g[OPEN] its contacts found open (the contact law, nonlinear Hertz: each contact once)."""
     b = n % 2
-    f, tau, _ = contact_force(sc, model, state, record, b, i, True)
+    f, tau, _, opened = contact_force(sc, model, state, record, b, i, True)
     g = ti.Vector([0.0] * TALLY, ti.f64)
+    g[OPEN] = opened
     if ti.static(sample):
         e = grain_energy(sc, model, state, b, i, f, tau)
         g[KIN], g[POT], g[U2] = e[0], e[1], e[2]
@@ -274,6 +277,7 @@ def add_tallies(record: ti.template(), g, sample: ti.template()):
     |u| into the largest seen."""
     record.source_work[None] += g[WORK]
     record.absorbed[None] += g[ABSORBED]
+    record.open_contact_steps[None] += g[OPEN]
     if ti.static(sample):
         add_energy(record, g)
 
@@ -339,8 +343,8 @@ def hertz_energy(sc: ti.template(), model: ti.template(), state: ti.template(), 
     before the step, which overwrites them): the leapfrog's energy to O(dt^2), as the law has no exact
     discrete one; and |u_n|^2 (m^2); as (K, P, |u|^2) in f64 for the caller to sum."""
     vi, ui = state.v[i], state.u[b, i]
-    _, _, pot_now = contact_force(sc, model, state, record, b, i, False)
-    _, _, pot_before = contact_force(sc, model, state, record, 1 - b, i, False)
+    _, _, pot_now, _ = contact_force(sc, model, state, record, b, i, False)
+    _, _, pot_before, _ = contact_force(sc, model, state, record, 1 - b, i, False)
     kin = 0.5 * model.mass[i] * vi.dot(vi)
     if ti.static(sc.rotation):
         kin += 0.5 * model.inertia[i] * state.omega[i] * state.omega[i]
@@ -414,7 +418,7 @@ def energy(sc: ti.template(), model: ti.template(), state: ti.template(), record
         if ti.static(sc.nonlinear):
             add_energy(record, hertz_energy(sc, model, state, record, b, i))
         else:
-            f, tau, _ = contact_force(sc, model, state, record, b, i, False)
+            f, tau, _, _ = contact_force(sc, model, state, record, b, i, False)
             add_energy(record, grain_energy(sc, model, state, b, i, f, tau))
     end_sample(record, s)
 
@@ -424,6 +428,6 @@ def forces(sc: ti.template(), model: ti.template(), state: ti.template(), record
            b: ti.i32, force: ti.template(), torque: ti.template()):
     """force [N] vec2 (N) and torque [N] (N m) of state buffer b, sources and dashpots left out."""
     for i in range(sc.n):
-        f, tau, _ = contact_force(sc, model, state, record, b, i, False)
+        f, tau, _, _ = contact_force(sc, model, state, record, b, i, False)
         force[i] = f
         torque[i] = tau

@@ -13,6 +13,7 @@ v_mid = (v_{n-1/2} + v_{n+1/2}) / 2.
 # no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -63,6 +64,8 @@ class Solver:
         # launches of K steps, each a parallel loop over the grains (a GPU's); else (the CPU's) all
         # steps between two stops in one launch, strips of grains handed to the threads (`Strips`)
         self.fused = self.arch not in CPU_ARCHS if fused is None else fused
+        if not self.fused and self.arch not in CPU_ARCHS:
+            raise ValueError(f"Solver: strips are the CPU's launches; on {self.arch} the steps are fused")
         self.precision, self.threads = precision, threads
         self.K = steps_per_launch
         patterns = offset_patterns(model)
@@ -72,7 +75,8 @@ class Solver:
                            slip_slots=self.scheme.slots if self.scheme.nonlinear and model.rotation else 0)
         self.fields = ModelFields(model, self.scheme, patterns)
         if not self.fused:
-            workers = threads or ti.lang.impl.current_cfg().cpu_max_num_threads
+            # no more workers than cores this process may use: a worker waiting on another spins
+            workers = min(threads or ti.lang.impl.current_cfg().cpu_max_num_threads, len(os.sched_getaffinity(0)))
             self.strips = Strips(model.n, index_reach(model, patterns), self.fields.receiver_grains,
                                  workers, width=strip_width, single=self.scheme.nonlinear)
         self.correction = correction

@@ -120,4 +120,3 @@ class Record:
 
     def load(self, arrays: dict):
         _load(self, arrays, cut={"trace"})
-

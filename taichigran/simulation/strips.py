@@ -15,7 +15,7 @@ whatever the thread count.
 import numpy as np
 import taichi as ti
 
-from taichigran.simulation.kernels import ABSORBED, KIN, POT, TALLY, U2, WORK, hertz_energy, step_grain
+from taichigran.simulation.kernels import ABSORBED, KIN, OPEN, POT, TALLY, U2, WORK, hertz_energy, step_grain
 
 STRIP_GRAINS = 2048        # least grains a strip (`Strips`): a step of it outlasts the items' hand-over
 MOST_STRIPS = 64
@@ -31,8 +31,8 @@ class Strips:
     sorted); `single`: one strip
     (the nonlinear Hertz law, whose energy reads both buffers of the neighbours before the step).
     The scheduling's fields: claim [1] (items taken), done [count] (each strip's last step done),
-    summed [count] (its last energy sample added), tally [count] vec2 f64 (its source work and
-    absorbed energy in this launch, J)."""
+    summed [count] (its last energy sample added), tally [count] vec3 f64 (its source work and
+    absorbed energy in this launch, J, and its contact-steps spent open)."""
 
     def __init__(self, n: int, reach: int, receiver_grains: np.ndarray, workers: int,
                  width: "int | None" = None, single: bool = False):
@@ -49,7 +49,7 @@ class Strips:
         self.claim = ti.field(ti.i32, shape=1)
         self.done = ti.field(ti.i32, shape=self.count)
         self.summed = ti.field(ti.i32, shape=self.count)
-        self.tally = ti.Vector.field(2, ti.f64, shape=self.count)
+        self.tally = ti.Vector.field(3, ti.f64, shape=self.count)
 
 
 @ti.kernel
@@ -62,7 +62,7 @@ def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
     for t in range(strips.count):
         strips.done[t] = n0 - 1
         strips.summed[t] = n0 - 1
-        strips.tally[t] = ti.Vector([0.0, 0.0], ti.f64)
+        strips.tally[t] = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     strips.claim[0] = 0
     for w in range(strips.workers * TASK):     # one task a worker (the backend's least: TASK)
         while w % TASK == 0:
@@ -79,6 +79,7 @@ def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
     for t in range(strips.count):              # the strips' tallies, in strip order
         record.source_work[None] += strips.tally[t][0]
         record.absorbed[None] += strips.tally[t][1]
+        record.open_contact_steps[None] += strips.tally[t][2]
 
 
 @ti.func
@@ -108,6 +109,7 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
             g += step_grain(sc, model, state, record, n, i, False)
     strips.tally[t][0] += g[WORK]
     strips.tally[t][1] += g[ABSORBED]
+    strips.tally[t][2] += g[OPEN]
     for r in range(strips.rows[t], strips.rows[t + 1]):
         record.trace[r, n] = state.v[model.receiver_grain[r]]
 
