@@ -28,11 +28,12 @@ class Strips:
     largest |j - i| of a contact), and a strip of at least STRIP_GRAINS grains where there are enough.
     `workers` tasks (at most one a strip) take the items (step, strip) in turn; `rows` [count + 1]
     i32: strip t's receivers are the trace rows rows[t] ... rows[t + 1] - 1 (`receiver_grains`,
-    sorted); `single`: one strip
-    (the nonlinear Hertz law, whose energy reads both buffers of the neighbours before the step).
-    The scheduling's fields: claim [1] (items taken), done [count] (each strip's last step done),
-    summed [count] (its last energy sample added), tally [count] vec3 f64 (its source work and
-    absorbed energy in this launch, J, and its contact-steps spent open)."""
+    sorted); `single`: one strip (the nonlinear Hertz law, whose energy reads both buffers of the
+    neighbours before the step). The scheduling's fields: claim [1] (items taken), done [count] (each
+    strip's last step done), tally [count] vec3 f64 (its source work and absorbed energy in this
+    launch, J, and its contact-steps spent open), part [count + 1, count] vec4 f64 (a ring of energy
+    samples: each strip's K, P and its source work and absorbed energy before the step, J) and
+    arrived [count + 1] (the strips in each)."""
 
     def __init__(self, n: int, reach: int, receiver_grains: np.ndarray, workers: int,
                  width: "int | None" = None, single: bool = False):
@@ -48,7 +49,8 @@ class Strips:
         self.rows.from_numpy(np.searchsorted(receiver_grains, starts).astype(np.int32))
         self.claim = ti.field(ti.i32, shape=1)
         self.done = ti.field(ti.i32, shape=self.count)
-        self.summed = ti.field(ti.i32, shape=self.count)
+        self.part = ti.Vector.field(4, ti.f64, shape=(self.count + 1, self.count))
+        self.arrived = ti.field(ti.i32, shape=self.count + 1)
         self.tally = ti.Vector.field(3, ti.f64, shape=self.count)
 
 
@@ -61,7 +63,6 @@ def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
     ti.loop_config(serialize=True)
     for t in range(strips.count):
         strips.done[t] = n0 - 1
-        strips.summed[t] = n0 - 1
         strips.tally[t] = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     strips.claim[0] = 0
     for w in range(strips.workers * TASK):     # one task a worker (the backend's least: TASK)
@@ -86,8 +87,8 @@ def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
 def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(),
                strips: ti.template(), n: ti.i32, t: ti.i32, every: ti.i32):
     """Step n of strip t's grains, summed in registers; its receivers' traces; its share of energy
-    sample n // every (if `every` divides n) added after strip t - 1's, so the sums do not depend on
-    which worker took which strip."""
+    sample n // every (if `every` divides n), summed in strip order (`strip_sample`), so the sums do
+    not depend on which worker took which strip."""
     lo, hi = t * strips.width, ti.min((t + 1) * strips.width, sc.n)
     g = ti.Vector([0.0] * TALLY, ti.f64)
     if n % every == 0:
@@ -103,7 +104,7 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
             u2 = ti.max(u2, gi[U2])
             g += gi
         g[U2] = u2
-        strip_sample(record, strips, n, t, n // every, g)
+        strip_sample(record, strips, t, n // every, g)
     else:
         for i in range(lo, hi):
             g += step_grain(sc, model, state, record, n, i, False)
@@ -115,22 +116,19 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
 
 
 @ti.func
-def strip_sample(record: ti.template(), strips: ti.template(), n: ti.i32, t: ti.i32, s: ti.i32, g):
-    """Strip t's energy g at step n (and its tallies before the step) into sample s, once strip t - 1
-    has put in its own: the first strip starts the sample from the launch's tallies."""
-    if t > 0:
-        while ti.atomic_add(strips.summed[t - 1], 0) < n:
-            pass
+def strip_sample(record: ti.template(), strips: ti.template(), t: ti.i32, s: ti.i32, g):
+    """Strip t's energy g (and its tallies before the step) into sample s: its part into a ring slot
+    of its own, and the last strip to arrive sums the parts in strip order from the launch's tallies.
+    No strip waits; a slot is free again before any strip reaches the sample count + 1 samples on
+    (a strip is at most one step ahead of its neighbours)."""
+    slot = s % (strips.count + 1)
     before = strips.tally[t]
-    if t == 0:
-        record.series[s, 0] = g[KIN]
-        record.series[s, 1] = g[POT]
-        record.series[s, 2] = record.source_work[None] + before[0]
-        record.series[s, 3] = record.absorbed[None] + before[1]
-    else:
-        record.series[s, 0] += g[KIN]
-        record.series[s, 1] += g[POT]
-        record.series[s, 2] += before[0]
-        record.series[s, 3] += before[1]
+    strips.part[slot, t] = ti.Vector([g[KIN], g[POT], before[0], before[1]])
     ti.atomic_max(record.max_displacement[None], ti.sqrt(g[U2]))
-    ti.atomic_max(strips.summed[t], n)
+    if ti.atomic_add(strips.arrived[slot], 1) == strips.count - 1:
+        acc = ti.Vector([0.0, 0.0, record.source_work[None], record.absorbed[None]], ti.f64)
+        for k in range(strips.count):
+            acc += strips.part[slot, k]
+        for c in ti.static(range(4)):
+            record.series[s, c] = acc[c]
+        strips.arrived[slot] = 0
