@@ -17,14 +17,15 @@ P = F.v, |F| and |v| over all grains (semi-implicit Euler):
 
 It stops when the largest net force on a grain is below `tolerance` times the mean contact force.
 
-On the device, one launch a step and no transfer (`step`, the kernels in `geometry.fire_kernels`):
-the cell list and the Verlet lists (skin SKIN) are rebuilt only when a contact may be missing from
-them (twice the largest displacement since the last build, plus the radii's growth since, above 0.95
-SKIN); each grain gathers its force from its list; the convergence test (then the packing is frozen),
-FIRE's dt and mixing, and the move. The host looks every CHECK steps (progress with an ETA, stop).
-Deterministic: no floating-point atomics, each grain sums its own neighbours in list order, a cell's
-members sorted by index after an integer-atomic fill, sums per block of BLOCK grains then over the
-blocks in order; so a seed gives the same packing, bit for bit, whatever the thread count.
+On the device, one launch a step, and a host look at one flag (`step`, the kernels in
+`geometry.fire_kernels`): the cell list and the Verlet lists (skin SKIN) are rebuilt only when a
+contact may be missing from them (twice the largest displacement since the last build, plus the
+radii's growth since, above 0.95 SKIN); each grain gathers its force from its list; the convergence
+test (then the packing is frozen), FIRE's dt and mixing, and the move. The host looks every CHECK
+steps (progress with an ETA, stop). Deterministic: no floating-point atomics, each grain sums its own
+neighbours in list order, a cell's members sorted by index after an integer-atomic fill, sums per
+block of BLOCK grains then over the blocks in order; so a seed gives the same packing, bit for bit,
+whatever the thread count.
 """
 # no `from __future__ import annotations`: Taichi reads kernel annotations as objects
 
@@ -147,10 +148,14 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     return s
 
 
-def step(s: Fields, scale: float, tolerance: float, may_stop: bool):
-    """One FIRE step on the device, one launch and no transfer: lists if needed, forces, control,
-    move."""
-    _step(s, scale, tolerance, int(may_stop))
+def step(s: Fields, scale: float, next_scale: float, tolerance: float, may_stop: bool):
+    """One FIRE step at radius scale `scale`: the lists first if the step before found that a contact
+    may be missing from them (the host reads that one flag: a launch of the rebuild's five parallel
+    loops cost 0.5 ms even with nothing to do, as much as a step of 1e4 grains), then forces,
+    control, move and the check for the step at `next_scale`, one launch."""
+    if s.flags[2]:
+        refresh(s, scale)
+    _step(s, scale, next_scale, tolerance, int(may_stop))
 
 
 def build_lists(s: Fields, scale: float):
@@ -201,9 +206,11 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
     `report(step, expected or None, text)` every CHECK steps."""
     control.load(s)
     s.flags[2] = 1
+    def scale_of(k):
+        return grow_from + (1 - grow_from) * k / grow_steps if k <= grow_steps else 1.0
+
     for k in range(1, max_steps + 1):
-        scale = grow_from + (1 - grow_from) * k / grow_steps if k <= grow_steps else 1.0
-        step(s, scale, tolerance, k > grow_steps)
+        step(s, scale_of(k), scale_of(k + 1), tolerance, k > grow_steps)
         if k % CHECK == 0 or k == max_steps:
             ctl = s.ctl.to_numpy()
             _check_flags(s)

@@ -1,6 +1,6 @@
 """The kernels of the FIRE relaxation (`geometry.fire`, which holds the fields and the host's loop):
 the cell and Verlet lists, the forces and their deterministic sums, FIRE's controller and the move,
-and `_step`, a whole FIRE step in one launch.
+and `_step`, a whole FIRE step in one launch (`refresh` before it when the lists need rebuilding).
 
 Lengths in D, k = 1 (`geometry.fire`). Deterministic: no floating-point atomics, each grain sums its
 own neighbours in list order, a cell's members sorted by index after an integer-atomic fill, sums per
@@ -210,8 +210,8 @@ def block_move(s: ti.template(), b):
 
 @ti.func
 def rebuild_lists(s: ti.template(), scale):
-    """The launch's first tasks, inlined at the top of `_step` and `refresh` (so each loop stays a
-    parallel task of its own): whether to rebuild, then, when asked, the cell and Verlet lists."""
+    """`refresh`'s tasks (each loop a parallel task of its own): whether to rebuild, then, when asked,
+    the cell and Verlet lists."""
     ti.loop_config(serialize=True)
     for _ in range(1):
         rebuild_wanted(s, scale)
@@ -231,10 +231,10 @@ def rebuild_lists(s: ti.template(), scale):
 
 
 @ti.kernel
-def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
-    """One FIRE step in one launch: the lists if a contact may be missing from them (`refresh`), the
-    forces and their sums (`_forces`), the control and the move (`_fire`)."""
-    rebuild_lists(s, scale)
+def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
+    """One FIRE step in one launch, its lists up to date: the forces and their sums (`_forces`), the
+    control and the move (`_fire`), then whether the next step (radius scale `next_scale`) needs
+    new lists (`rebuild_wanted`: flags[2], which the host looks at before it, `fire.step`)."""
     for b in range(s.nb):
         block_forces(s, b, scale)
     ti.loop_config(serialize=True)
@@ -244,6 +244,9 @@ def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
     for b in range(s.nb):
         if s.ctl[STOPPED] == 0:
             block_move(s, b)
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        rebuild_wanted(s, next_scale)
 
 
 @ti.kernel
