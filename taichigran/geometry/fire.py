@@ -105,6 +105,7 @@ class Fields:
     squared displacements since the last build partd [nb]; the totals sums [7] and the FIRE state
     ctl [12]."""
     grid: Grid
+    serial: bool                                # one CPU thread: the step's loops on the launching one
     n: int
     nb: int
     ncell: int
@@ -132,7 +133,9 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     nb = (n + BLOCK - 1) // BLOCK
     ncell = g.ncx * g.ncy
     vec = lambda: ti.Vector.field(2, ti.f64, shape=n)
-    s = Fields(grid=g, n=n, nb=nb, ncell=ncell, x=vec(), v=vec(), f=vec(), xref=vec(),
+    cfg = ti.lang.impl.current_cfg()
+    serial = cfg.arch in (ti.x64, ti.arm64) and cfg.cpu_max_num_threads == 1
+    s = Fields(grid=g, serial=serial, n=n, nb=nb, ncell=ncell, x=vec(), v=vec(), f=vec(), xref=vec(),
                r0=ti.field(ti.f64, shape=n), inv_m=ti.field(ti.f64, shape=n),
                nl=ti.field(ti.i32, shape=(n, SLOTS + 1)), nc=ti.field(ti.i32, shape=n),
                cell_n=ti.field(ti.i32, shape=ncell), cell_i=ti.field(ti.i32, shape=(ncell, g.cap)),

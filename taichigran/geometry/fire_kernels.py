@@ -210,19 +210,24 @@ def block_move(s: ti.template(), b):
 
 @ti.func
 def rebuild_lists(s: ti.template(), scale):
-    """`refresh`'s tasks (each loop a parallel task of its own): whether to rebuild, then, when asked,
-    the cell and Verlet lists."""
+    """`refresh`'s tasks (each loop a parallel task of its own, or with `s.serial` on the launching
+    thread): whether to rebuild, then, when asked, the cell and Verlet lists."""
     ti.loop_config(serialize=True)
     for _ in range(1):
         rebuild_wanted(s, scale)
+    ti.loop_config(serialize=s.serial)
     for c in range(s.ncell * s.flags[2]):
         s.cell_n[c] = 0
+    ti.loop_config(serialize=s.serial)
     for i in range(s.n * s.flags[2]):
         fill_cell(s, i)
+    ti.loop_config(serialize=s.serial)
     for c in range(s.ncell * s.flags[2]):
         sort_cell(s, c)
+    ti.loop_config(serialize=s.serial)
     for i in range(s.n * s.flags[2]):
         verlet_list(s, i, scale)
+    ti.loop_config(serialize=s.serial)
     for b in range(s.nb * s.flags[2]):
         s.partd[b] = 0.0
     ti.loop_config(serialize=True)
@@ -234,13 +239,16 @@ def rebuild_lists(s: ti.template(), scale):
 def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
     """One FIRE step in one launch, its lists up to date: the forces and their sums (`_forces`), the
     control and the move (`_fire`), then whether the next step (radius scale `next_scale`) needs
-    new lists (`rebuild_wanted`: flags[2], which the host looks at before it, `fire.step`)."""
+    new lists (`rebuild_wanted`: flags[2], which the host looks at before it, `fire.step`). With
+    `s.serial` (one CPU thread) the loops run on the launching thread: no job for the pool's worker."""
+    ti.loop_config(serialize=s.serial)
     for b in range(s.nb):
         block_forces(s, b, scale)
     ti.loop_config(serialize=True)
     for _ in range(1):
         totals(s)
         control(s, tolerance, may_stop)
+    ti.loop_config(serialize=s.serial)
     for b in range(s.nb):
         if s.ctl[STOPPED] == 0:
             block_move(s, b)
