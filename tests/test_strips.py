@@ -16,11 +16,12 @@ RECEIVERS = [{"position": [x, y]} for x in (1.5e-3, 6e-3, 10.5e-3) for y in (1.5
 TALL = [{"position": [x, y]} for x in (2e-3, 6e-3) for y in (4e-3, 12e-3, 20e-3, 28e-3)]
 
 
-def run(model, scene, **kw):
-    """The run's traces, energy series and tallies, and its strips (None: fused)."""
+def run(model, scene, every=8, **kw):
+    """The run's traces, energy series and tallies, and its strips (None: fused); energy samples every
+    `every` steps (8, a multiple of the fused K: the same samples)."""
     dt = 0.8 * 2 / model.omega_max()
     solver = Solver(model, scene.source, dt=dt, steps=150, precision="f64", dt_critical=2 / model.omega_max(), **kw)
-    result = solver.run(energy_every=8)              # a multiple of the fused K: the same samples
+    result = solver.run(energy_every=every)
     return result, solver.record.read(), getattr(solver, "strips", None)
 
 
@@ -53,6 +54,10 @@ def test_strips_step_as_the_fused_launches_whatever_the_threads(kind):
         assert tally_two[key] == pytest.approx(tally_fused[key], rel=1e-12) and tally_fused[key] > 0, key
     peak = np.abs(fused.traces).max()
     assert peak > 0 and np.abs(two.traces - fused.traces).max() < 1e-12 * peak
+    every_step = [run(model, scene, every=1, threads=t, strip_width=reach)[0].energy for t in (2, 1)]
+    for key in ("kinetic", "potential", "source_work", "absorbed"):    # the samples' ring reused most
+        assert len(every_step[0][key]) == 151 and np.array_equal(every_step[0][key], every_step[1][key])
+        assert np.array_equal(every_step[0][key][:150:8], two.energy[key][:-1]), key
 
 
 def test_strips_are_a_reach_wide_at_least():

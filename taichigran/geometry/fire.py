@@ -105,6 +105,7 @@ class Fields:
     squared displacements since the last build partd [nb]; the totals sums [7] and the FIRE state
     ctl [12]."""
     grid: Grid
+    cpu: bool                                   # the host looks at the rebuild flag (a GPU: in the step)
     serial: bool                                # one CPU thread: the step's loops on the launching one
     n: int
     nb: int
@@ -134,8 +135,9 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     ncell = g.ncx * g.ncy
     vec = lambda: ti.Vector.field(2, ti.f64, shape=n)
     cfg = ti.lang.impl.current_cfg()
-    serial = cfg.arch in (ti.x64, ti.arm64) and cfg.cpu_max_num_threads == 1
-    s = Fields(grid=g, serial=serial, n=n, nb=nb, ncell=ncell, x=vec(), v=vec(), f=vec(), xref=vec(),
+    cpu = cfg.arch in (ti.x64, ti.arm64)
+    s = Fields(grid=g, cpu=cpu, serial=cpu and cfg.cpu_max_num_threads == 1, n=n, nb=nb, ncell=ncell,
+               x=vec(), v=vec(), f=vec(), xref=vec(),
                r0=ti.field(ti.f64, shape=n), inv_m=ti.field(ti.f64, shape=n),
                nl=ti.field(ti.i32, shape=(n, SLOTS + 1)), nc=ti.field(ti.i32, shape=n),
                cell_n=ti.field(ti.i32, shape=ncell), cell_i=ti.field(ti.i32, shape=(ncell, g.cap)),
@@ -153,10 +155,11 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
 
 def step(s: Fields, scale: float, next_scale: float, tolerance: float, may_stop: bool):
     """One FIRE step at radius scale `scale`: the lists first if the step before found that a contact
-    may be missing from them (the host reads that one flag: a launch of the rebuild's five parallel
-    loops cost 0.5 ms even with nothing to do, as much as a step of 1e4 grains), then forces,
-    control, move and the check for the step at `next_scale`, one launch."""
-    if s.flags[2]:
+    may be missing from them (on the CPU the host reads that one flag: a launch of the rebuild's five
+    parallel loops cost 0.5 ms even with nothing to do, as much as a step of 1e4 grains; a GPU keeps
+    them in the step, without a read-back), then forces, control, move and the check for the step at
+    `next_scale`, one launch."""
+    if s.cpu and s.flags[2]:                   # on a GPU the step itself rebuilds: no read-back
         refresh(s, scale)
     _step(s, scale, next_scale, tolerance, int(may_stop))
 

@@ -240,7 +240,10 @@ def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64
     """One FIRE step in one launch, its lists up to date: the forces and their sums (`_forces`), the
     control and the move (`_fire`), then whether the next step (radius scale `next_scale`) needs
     new lists (`rebuild_wanted`: flags[2], which the host looks at before it, `fire.step`). With
-    `s.serial` (one CPU thread) the loops run on the launching thread: no job for the pool's worker."""
+    `s.serial` (one CPU thread) the loops run on the launching thread: no job for the pool's worker.
+    On a GPU (not `s.cpu`) the lists are rebuilt here first, as needed (`rebuild_lists`)."""
+    if ti.static(not s.cpu):
+        rebuild_lists(s, scale)
     ti.loop_config(serialize=s.serial)
     for b in range(s.nb):
         block_forces(s, b, scale)
@@ -252,9 +255,10 @@ def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64
     for b in range(s.nb):
         if s.ctl[STOPPED] == 0:
             block_move(s, b)
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        rebuild_wanted(s, next_scale)
+    if ti.static(s.cpu):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            rebuild_wanted(s, next_scale)
 
 
 @ti.kernel
@@ -266,6 +270,7 @@ def refresh(s: ti.template(), scale: ti.f64):
 @ti.kernel
 def _forces(s: ti.template(), scale: ti.f64):
     """f from the overlaps and the walls, then their totals `sums` (`block_forces`)."""
+    ti.loop_config(serialize=s.serial)
     for b in range(s.nb):                        # per block in parallel, then the blocks in order
         block_forces(s, b, scale)
     ti.loop_config(serialize=True)
@@ -279,6 +284,7 @@ def _fire(s: ti.template(), tolerance: ti.f64, may_stop: ti.i32):
     ti.loop_config(serialize=True)
     for _ in range(1):
         control(s, tolerance, may_stop)
+    ti.loop_config(serialize=s.serial)
     for b in range(s.nb):
         if s.ctl[STOPPED] == 0:
             block_move(s, b)

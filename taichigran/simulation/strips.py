@@ -61,9 +61,11 @@ def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
     `every` divides: the grains in strips (`Strips`), each step of each strip an item that
     `strips.workers` tasks take in turn, (n, s) once strips s - 1, s, s + 1 have done step n - 1."""
     ti.loop_config(serialize=True)
-    for t in range(strips.count):
-        strips.done[t] = n0 - 1
-        strips.tally[t] = ti.Vector([0.0, 0.0, 0.0], ti.f64)
+    for t in range(strips.count + 1):
+        strips.arrived[t] = 0
+        if t < strips.count:
+            strips.done[t] = n0 - 1
+            strips.tally[t] = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     strips.claim[0] = 0
     for w in range(strips.workers * TASK):     # one task a worker (the backend's least: TASK)
         while w % TASK == 0:
