@@ -121,8 +121,9 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
 def strip_sample(record: ti.template(), strips: ti.template(), t: ti.i32, s: ti.i32, g):
     """Strip t's energy g (and its tallies before the step) into sample s: its part into a ring slot
     of its own, and the last strip to arrive sums the parts in strip order from the launch's tallies.
-    No strip waits; a slot is free again before any strip reaches the sample count + 1 samples on
-    (a strip is at most one step ahead of its neighbours)."""
+    No strip waits; a slot is free again before any strip reaches the sample count + 1 samples on: a
+    strip starts step m only once every strip d away has done step m - d, so by then every strip, the
+    reducer of the slot's last sample included, has done that sample's step."""
     slot = s % (strips.count + 1)
     before = strips.tally[t]
     strips.part[slot, t] = ti.Vector([g[KIN], g[POT], before[0], before[1]])
