@@ -30,7 +30,13 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None =
     fp = ti.f32 if precision == "f32" else ti.f64
     with contextlib.redirect_stdout(io.StringIO()):                 # "[Taichi] Starting on arch"
         ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, **kwargs)
-    return str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+    return running()[0]
+
+
+def running() -> tuple[str, int]:
+    """(the arch Taichi runs on, e.g. "x64" or "cuda"; its CPU threads) as it was last initialised."""
+    cfg = _taichi().lang.impl.current_cfg()
+    return str(cfg.arch).split(".")[-1], int(cfg.cpu_max_num_threads)
 
 
 def ensure_taichi(arch: str = "cpu"):

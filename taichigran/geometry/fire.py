@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from taichigran.backend import init_taichi
+from taichigran.backend import CPU_ARCHS, init_taichi, running
 from taichigran.geometry.fire_kernels import (
     ALPHA,
     BLOCK,
@@ -134,9 +134,9 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     nb = (n + BLOCK - 1) // BLOCK
     ncell = g.ncx * g.ncy
     vec = lambda: ti.Vector.field(2, ti.f64, shape=n)
-    cfg = ti.lang.impl.current_cfg()
-    cpu = cfg.arch in (ti.x64, ti.arm64)
-    s = Fields(grid=g, cpu=cpu, serial=cpu and cfg.cpu_max_num_threads == 1, n=n, nb=nb, ncell=ncell,
+    arch, threads = running()
+    cpu = arch in CPU_ARCHS
+    s = Fields(grid=g, cpu=cpu, serial=cpu and threads == 1, n=n, nb=nb, ncell=ncell,
                x=vec(), v=vec(), f=vec(), xref=vec(),
                r0=ti.field(ti.f64, shape=n), inv_m=ti.field(ti.f64, shape=n),
                nl=ti.field(ti.i32, shape=(n, SLOTS + 1)), nc=ti.field(ti.i32, shape=n),

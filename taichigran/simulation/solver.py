@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import taichi as ti
 
-from taichigran.backend import CPU_ARCHS, init_taichi
+from taichigran.backend import CPU_ARCHS, init_taichi, running
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
 from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns
@@ -76,7 +76,7 @@ class Solver:
         self.fields = ModelFields(model, self.scheme, patterns)
         if not self.fused:
             # no more workers than cores this process may use: a worker waiting on another spins
-            workers = min(threads or ti.lang.impl.current_cfg().cpu_max_num_threads, len(os.sched_getaffinity(0)))
+            workers = min(threads or running()[1], len(os.sched_getaffinity(0)))
             self.strips = Strips(model.n, index_reach(model, patterns), self.fields.receiver_grains,
                                  workers, width=strip_width, single=self.scheme.nonlinear)
         self.correction = correction
@@ -97,7 +97,7 @@ class Solver:
     def strip_steps(self, n0: int, count: int, every: int):
         """Steps n0 ... n0 + count - 1 in one launch of strips, sampling the energy where `every`
         divides the step."""
-        self._launch(strip_steps, (), n0, every, count)
+        self._launch(strip_steps, (), self.strips, n0, every, count)
 
     def energy(self, n_done: int, s: int):
         """Energy sample s after n_done steps, with no step to carry it (the last one)."""
@@ -107,8 +107,7 @@ class Solver:
         """Launch a pass on this solver's fields. The first launch of a variant (its compile-time
         arguments) is preceded by one that does no work (no grains, or no steps): it compiles the
         pass, or loads it from the offline cache, timed apart from the loop (`first_launches`)."""
-        args = (self.scheme, self.fields, self.state, self.record,
-                *((self.strips,) if kernel is strip_steps else ()), *args)
+        args = (self.scheme, self.fields, self.state, self.record, *args)
         key = (kernel.__name__, *variant)
         if key not in self._first_launch:
             t = time.perf_counter()
