@@ -17,8 +17,8 @@ def _on_ctrl_c(signum, frame):
 signal.signal(signal.SIGINT, _on_ctrl_c)
 try:
     from taichigran.cli import main
-except BaseException:
-    if not _ctrl_c:
+except BaseException as error:
+    if not (_ctrl_c or isinstance(error, KeyboardInterrupt)):
         raise
     print("taichigran: interrupted while starting; nothing was run", file=sys.stderr, flush=True)
     os._exit(130)   # not sys.exit: half-imported modules' shutdown can re-raise the interrupt (exit -2)
