@@ -11,6 +11,8 @@ import os
 
 ARCH_NAMES = ("cpu", "gpu", "cuda", "vulkan")
 CPU_ARCHS = ("x64", "arm64")           # what `init_taichi` returns when it runs on the CPU
+CPU_TASK = 512     # the CPU backend's largest block of a parallel loop: in `range(workers * CPU_TASK)`
+                   # each multiple of CPU_TASK, a worker, falls in a task of its own
 
 
 def _taichi():
@@ -37,6 +39,12 @@ def running() -> tuple[str, int]:
     """(the arch Taichi runs on, e.g. "x64" or "cuda"; its CPU threads) as it was last initialised."""
     cfg = _taichi().lang.impl.current_cfg()
     return str(cfg.arch).split(".")[-1], int(cfg.cpu_max_num_threads)
+
+
+def cpu_workers(threads: int | None = None) -> int:
+    """How many workers a launch of one task a worker may have: no more than Taichi's CPU threads
+    (`threads`, or all it runs with) nor the cores this process may use (a waiting worker spins)."""
+    return max(1, min(threads or running()[1], len(os.sched_getaffinity(0))))
 
 
 def ensure_taichi(arch: str = "cpu"):

@@ -16,13 +16,15 @@ def placement(side=9e-3, seed=5):
     return disorder._placement("random", side, side, D, 0.2, 0.15, np.random.default_rng(seed))
 
 
-def relax_on(threads, xy0, r, box):
-    """fire.iterate on `threads` CPU threads, lengths in D; returns the positions, the lists' rebuilds
+def relax_on(threads, xy0, r, box, launch_a_step=False):
+    """fire.iterate on `threads` CPU threads, lengths in D (`launch_a_step`: a GPU's loop, one launch
+    a step that rebuilds its own lists, run on the CPU); returns the positions, the lists' rebuilds
     and (steps, converged, residual)."""
     init_taichi("cpu", "f64", threads=threads)
     xy, r = xy0 / D, r / D
     mass = (r / 0.5) ** 2
     s = fire.allocate(xy, r, mass, fire.grid(xy, r, tuple(b / D for b in box)))
+    s.cpu = not launch_a_step
     result = fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, tolerance=fire.TOLERANCE,
                           max_steps=fire.MAX_STEPS, grow_steps=fire.GROW_STEPS, grow_from=fire.GROW_FROM)
     return s.x.to_numpy(), int(s.flags[3]), result
@@ -36,6 +38,15 @@ def test_same_packing_bit_for_bit_whatever_the_run_and_thread_count():
         assert (rebuilds, result) == runs[0][1:]
     rebuilds, (steps, converged, _) = runs[0][1:]
     assert converged and 1 < rebuilds < steps / 10      # the lists rebuilt only when grains have moved
+
+
+def test_cpu_launches_of_many_steps_give_the_one_launch_a_step_packing():
+    """The CPU's launches (`_steps`: workers, barriers, lists rebuilt between launches) against the
+    GPU's loop run on the CPU (`_step`, its rebuild inside): the same packing, bit for bit."""
+    xy0, r, box, _ = placement(seed=7)
+    many, single = relax_on(2, xy0, r, box), relax_on(2, xy0, r, box, launch_a_step=True)
+    np.testing.assert_array_equal(many[0], single[0])
+    assert many[1:] == single[1:] and many[2][1]
 
 
 def numpy_net_forces(xy, r, box):

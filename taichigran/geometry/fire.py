@@ -17,12 +17,15 @@ P = F.v, |F| and |v| over all grains (semi-implicit Euler):
 
 It stops when the largest net force on a grain is below `tolerance` times the mean contact force.
 
-On the device, one launch a step, and a host look at one flag (`step`, the kernels in
-`geometry.fire_kernels`): the cell list and the Verlet lists (skin SKIN) are rebuilt only when a
-contact may be missing from them (twice the largest displacement since the last build, plus the
-radii's growth since, above 0.95 SKIN); each grain gathers its force from its list; the convergence
-test (then the packing is frozen), FIRE's dt and mixing, and the move. The host looks every CHECK
-steps (progress with an ETA, stop). Deterministic: no floating-point atomics, each grain sums its own
+On the device (the kernels in `geometry.fire_kernels`): the cell list and the Verlet lists (skin
+SKIN) are rebuilt only when a contact may be missing from them (twice the largest displacement since
+the last build, plus the radii's growth since, above 0.95 SKIN); each grain gathers its force from
+its list; the convergence test (then the packing is frozen), FIRE's dt and mixing, and the move. A GPU
+takes one launch a step (`step`, the rebuild in it); the CPU one launch for all the steps up to the
+host's next look or rebuild, one task a worker and a barrier between forces, control and move
+(`_steps`: a parallel loop a phase woke the pool's threads three times a step, and a second core
+gave nothing), the lists rebuilt between launches. The host looks every CHECK steps (progress with
+an ETA, stop). Deterministic: no floating-point atomics, each grain sums its own
 neighbours in list order, a cell's members sorted by index after an integer-atomic fill, sums per
 block of BLOCK grains then over the blocks in order; so a seed gives the same packing, bit for bit,
 whatever the thread count.
@@ -35,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from taichigran.backend import CPU_ARCHS, init_taichi, running
+from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi, running
 from taichigran.geometry.fire_kernels import (
     ALPHA,
     BLOCK,
@@ -51,8 +54,10 @@ from taichigran.geometry.fire_kernels import (
     STEPS,
     STOPPED,
     SUMS,
+    TAKEN,
     _forces,
     _step,
+    _steps,
     refresh,
 )
 from taichigran.progress import Progress
@@ -103,10 +108,12 @@ class Fields:
     cell_n [ncx ncy] and members cell_i [ncx ncy, cap] (cell cx ncy + cy); flags [4] (cell overflow,
     list overflow, rebuild now, rebuilds so far); per-block partial sums part [nb, 7] and largest
     squared displacements since the last build partd [nb]; the totals sums [7] and the FIRE state
-    ctl [12]."""
+    ctl [12]; the CPU's launches of many steps (`_steps`) hand over through sync [4, 16] (a counter a
+    cache line) and read step k's radius scale from scales [grow steps + 2] (`iterate` fills it)."""
     grid: Grid
     cpu: bool                                   # the host looks at the rebuild flag (a GPU: in the step)
-    serial: bool                                # one CPU thread: the step's loops on the launching one
+    serial: bool                                # one CPU thread: the rebuild's loops on the launching one
+    workers: int                                # the CPU's launches of many steps: a task each
     n: int
     nb: int
     ncell: int
@@ -125,6 +132,8 @@ class Fields:
     partd: object
     sums: object
     ctl: object
+    sync: object
+    scales: object = None
 
 
 def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields:
@@ -136,14 +145,15 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     vec = lambda: ti.Vector.field(2, ti.f64, shape=n)
     arch, threads = running()
     cpu = arch in CPU_ARCHS
-    s = Fields(grid=g, cpu=cpu, serial=cpu and threads == 1, n=n, nb=nb, ncell=ncell,
+    s = Fields(grid=g, cpu=cpu, serial=cpu and threads == 1, workers=cpu_workers() if cpu else 1,
+               n=n, nb=nb, ncell=ncell,
                x=vec(), v=vec(), f=vec(), xref=vec(),
                r0=ti.field(ti.f64, shape=n), inv_m=ti.field(ti.f64, shape=n),
                nl=ti.field(ti.i32, shape=(n, SLOTS + 1)), nc=ti.field(ti.i32, shape=n),
                cell_n=ti.field(ti.i32, shape=ncell), cell_i=ti.field(ti.i32, shape=(ncell, g.cap)),
                flags=ti.field(ti.i32, shape=4), part=ti.field(ti.f64, shape=(nb, SUMS)),
                partd=ti.field(ti.f64, shape=nb), sums=ti.field(ti.f64, shape=SUMS),
-               ctl=ti.field(ti.f64, shape=12))
+               ctl=ti.field(ti.f64, shape=12), sync=ti.field(ti.i32, shape=(4, 16)))
     s.x.from_numpy(np.ascontiguousarray(xy, dtype=np.float64))
     s.r0.from_numpy(np.ascontiguousarray(r, dtype=np.float64))
     s.inv_m.from_numpy(np.ascontiguousarray(1 / mass, dtype=np.float64))
@@ -154,11 +164,11 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
 
 
 def step(s: Fields, scale: float, next_scale: float, tolerance: float, may_stop: bool):
-    """One FIRE step at radius scale `scale`: the lists first if the step before found that a contact
-    may be missing from them (on the CPU the host reads that one flag: a launch of the rebuild's five
-    parallel loops cost 0.5 ms even with nothing to do, as much as a step of 1e4 grains; a GPU keeps
-    them in the step, without a read-back), then forces, control, move and the check for the step at
-    `next_scale`, one launch."""
+    """One FIRE step at radius scale `scale` in one launch (a GPU's; the CPU's take many, `_steps`):
+    the lists first if the step before found that a contact may be missing from them (on the CPU the
+    host reads that one flag: a launch of the rebuild's five parallel loops cost 0.5 ms even with
+    nothing to do; a GPU keeps them in the step, without a read-back), then forces, control, move and
+    the check for the step at `next_scale`."""
     if s.cpu and s.flags[2]:                   # on a GPU the step itself rebuilds: no read-back
         refresh(s, scale)
     _step(s, scale, next_scale, tolerance, int(may_stop))
@@ -215,12 +225,23 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
     def scale_of(k):
         return grow_from + (1 - grow_from) * k / grow_steps if k <= grow_steps else 1.0
 
-    for k in range(1, max_steps + 1):
-        step(s, scale_of(k), scale_of(k + 1), tolerance, k > grow_steps)
-        if k % CHECK == 0 or k == max_steps:
+    s.scales = ti.field(ti.f64, shape=grow_steps + 2)
+    s.scales.from_numpy(np.array([scale_of(k) for k in range(grow_steps + 2)]))
+    k = 1
+    while k <= max_steps:
+        look = min(k + CHECK - 1 - (k - 1) % CHECK, max_steps)     # the host looks after this step
+        if s.cpu:                              # launches up to the look, new lists between them
+            if s.flags[2]:
+                refresh(s, scale_of(k))
+            _steps(s, k, look - k + 1, tolerance, grow_steps)
+            k += int(s.sync[TAKEN, 0])
+        else:
+            step(s, scale_of(k), scale_of(k + 1), tolerance, k > grow_steps)
+            k += 1
+        if k > look or s.ctl[STOPPED]:
             ctl = s.ctl.to_numpy()
             _check_flags(s)
-            report(k, expected if expected and k < expected else None,
+            report(look, expected if expected and look < expected else None,
                    f"residual force {ctl[RESIDUAL]:.1e} of the mean contact force")
             if ctl[STOPPED]:
                 break

@@ -1,6 +1,7 @@
 """The kernels of the FIRE relaxation (`geometry.fire`, which holds the fields and the host's loop):
 the cell and Verlet lists, the forces and their deterministic sums, FIRE's controller and the move,
-and `_step`, a whole FIRE step in one launch (`refresh` before it when the lists need rebuilding).
+`_step`, a whole FIRE step in one launch (a GPU's), and `_steps`, the CPU's launches of many steps
+(`refresh` before either when the lists need rebuilding).
 
 Lengths in D, k = 1 (`geometry.fire`). Deterministic: no floating-point atomics, each grain sums its
 own neighbours in list order, a cell's members sorted by index after an integer-atomic fill, sums per
@@ -9,6 +10,8 @@ block of BLOCK grains then over the blocks in order.
 # no `from __future__ import annotations`: Taichi reads kernel annotations as objects
 
 import taichi as ti
+
+from taichigran.backend import CPU_TASK
 
 SKIN = 0.15                # Verlet skin, in diameters D
 SLOTS = 16                 # neighbour-list slots per grain
@@ -21,6 +24,8 @@ POWER, F2, V2, FMAX, DISP2, CONTACTS, OVERLAP = range(7)
 SUMS = 7
 # entries of the device-side FIRE state `ctl`
 DT, ALPHA, SINCE, CV, CF, DT_MAX, DT_MIN, STOPPED, STEPS, RESIDUAL, SCALE_BUILT, R_MAX = range(12)
+# rows of `sync`, the CPU's launches of many steps (`_steps`): each counter a cache line of its own
+ARRIVED, FORCE_BLOCKS, MOVE_BLOCKS, TAKEN = range(4)
 
 
 @ti.func
@@ -71,13 +76,19 @@ def verlet_list(s: ti.template(), i, scale):
 
 
 @ti.func
-def rebuild_wanted(s: ti.template(), scale):
-    """Set flags[2] if a contact may be missing from the lists (serial: the blocks' largest
-    displacements in order)."""
+def rebuild_due(s: ti.template(), scale) -> ti.i32:
+    """Whether a contact may be missing from the lists at radius scale `scale` (serial: the blocks'
+    largest displacements in order)."""
     d2 = 0.0
     for b in range(s.nb):
         d2 = ti.max(d2, s.partd[b])
-    if 2 * ti.sqrt(d2) + 2 * s.ctl[R_MAX] * (scale - s.ctl[SCALE_BUILT]) > 0.95 * SKIN:
+    return 2 * ti.sqrt(d2) + 2 * s.ctl[R_MAX] * (scale - s.ctl[SCALE_BUILT]) > 0.95 * SKIN
+
+
+@ti.func
+def rebuild_wanted(s: ti.template(), scale):
+    """Set flags[2] if a contact may be missing from the lists (`rebuild_due`)."""
+    if rebuild_due(s, scale):
         s.flags[2] = 1
 
 
@@ -259,6 +270,64 @@ def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64
         ti.loop_config(serialize=True)
         for _ in range(1):
             rebuild_wanted(s, next_scale)
+
+
+@ti.func
+def barrier(s: ti.template(), arrivals):
+    """Arrive, then wait until the workers have arrived `arrivals` times in all in this launch."""
+    ti.atomic_add(s.sync[ARRIVED, 0], 1)
+    while ti.atomic_add(s.sync[ARRIVED, 0], 0) < arrivals:
+        pass
+
+
+@ti.func
+def take_blocks(s: ti.template(), counter, scale, forces: ti.template()):
+    """Take blocks from `counter` until none is left: their forces (`block_forces`), or their moves."""
+    b = ti.atomic_add(s.sync[counter, 0], 1)
+    while b < s.nb:
+        if ti.static(forces):
+            block_forces(s, b, scale)
+        else:
+            block_move(s, b)
+        b = ti.atomic_add(s.sync[counter, 0], 1)
+
+
+@ti.kernel
+def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_steps: ti.i32):
+    """FIRE steps k0 ... k0 + count - 1 on the CPU in one launch, one task a worker (`s.workers`), the
+    lists up to date: each step the workers take the blocks' forces, worker 0 sums them and runs the
+    control (as `_step` does), the workers take the blocks' moves; a barrier after each of the three.
+    It ends early when the packing is relaxed or the next step needs new lists (flags[2], for the
+    host's `refresh`), which every worker finds alike from the blocks' displacements. The radius
+    scale of step k is scales[min(k, grow_steps + 1)]; sync[TAKEN, 0]: the steps it took."""
+    ti.loop_config(serialize=True)
+    for c in range(4):
+        s.sync[c, 0] = 0
+    for w in range(s.workers * CPU_TASK):      # one task a worker (`backend.CPU_TASK`)
+        if w % CPU_TASK == 0:
+            k, arrivals = k0, 0
+            while k < k0 + count:
+                take_blocks(s, FORCE_BLOCKS, s.scales[ti.min(k, grow_steps + 1)], True)
+                arrivals += s.workers
+                barrier(s, arrivals)
+                if w == 0:
+                    totals(s)
+                    control(s, tolerance, k > grow_steps)
+                    s.sync[FORCE_BLOCKS, 0], s.sync[MOVE_BLOCKS, 0] = 0, 0
+                arrivals += s.workers
+                barrier(s, arrivals)
+                if s.ctl[STOPPED] != 0:
+                    break
+                take_blocks(s, MOVE_BLOCKS, 0.0, False)
+                arrivals += s.workers
+                barrier(s, arrivals)
+                k += 1
+                if w == 0:
+                    s.sync[TAKEN, 0] = k - k0
+                if rebuild_due(s, s.scales[ti.min(k, grow_steps + 1)]):
+                    if w == 0:
+                        s.flags[2] = 1
+                    break
 
 
 @ti.kernel

@@ -13,14 +13,13 @@ v_mid = (v_{n-1/2} + v_{n+1/2}) / 2.
 # no `from __future__ import annotations` here: Taichi reads kernel annotations as objects
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import taichi as ti
 
-from taichigran.backend import CPU_ARCHS, init_taichi, running
+from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
 from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns
@@ -75,10 +74,8 @@ class Solver:
                            slip_slots=self.scheme.slots if self.scheme.nonlinear and model.rotation else 0)
         self.fields = ModelFields(model, self.scheme, patterns)
         if not self.fused:
-            # no more workers than cores this process may use: a worker waiting on another spins
-            workers = min(threads or running()[1], len(os.sched_getaffinity(0)))
             self.strips = Strips(model.n, index_reach(model, patterns), self.fields.receiver_grains,
-                                 workers, width=strip_width, single=self.scheme.nonlinear)
+                                 cpu_workers(threads), width=strip_width, single=self.scheme.nonlinear)
         self.correction = correction
         self.stepped = steps + (correction.extra_steps if correction else 0)
         self.record = Record(len(self.fields.receiver_grains), self.stepped, self.scheme.real)

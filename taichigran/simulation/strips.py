@@ -15,11 +15,11 @@ whatever the thread count.
 import numpy as np
 import taichi as ti
 
+from taichigran.backend import CPU_TASK
 from taichigran.simulation.kernels import ABSORBED, KIN, OPEN, POT, TALLY, U2, WORK, hertz_energy, step_grain
 
 STRIP_GRAINS = 2048        # least grains a strip (`Strips`): a step of it outlasts the items' hand-over
 MOST_STRIPS = 64
-TASK = 512                 # the CPU backend's smallest task of a parallel loop (iterations): one a worker
 
 
 class Strips:
@@ -67,8 +67,8 @@ def strip_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
             strips.done[t] = n0 - 1
             strips.tally[t] = ti.Vector([0.0, 0.0, 0.0], ti.f64)
     strips.claim[0] = 0
-    for w in range(strips.workers * TASK):     # one task a worker (the backend's least: TASK)
-        while w % TASK == 0:
+    for w in range(strips.workers * CPU_TASK):     # one task a worker (`backend.CPU_TASK`)
+        while w % CPU_TASK == 0:
             item = ti.atomic_add(strips.claim[0], 1)
             if item >= count * strips.count:
                 break
