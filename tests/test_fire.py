@@ -16,15 +16,15 @@ def placement(side=9e-3, seed=5):
     return disorder._placement("random", side, side, D, 0.2, 0.15, np.random.default_rng(seed))
 
 
-def relax_on(threads, xy0, r, box, launch_a_step=False):
+def relax_on(threads, xy0, r, box, launch_a_step=False, workers=None):
     """fire.iterate on `threads` CPU threads, lengths in D (`launch_a_step`: a GPU's loop, one launch
-    a step that rebuilds its own lists, run on the CPU); returns the positions, the lists' rebuilds
-    and (steps, converged, residual)."""
+    a step that rebuilds its own lists, run on the CPU; `workers`: tasks of the CPU's launches, else
+    one a thread); returns the positions, the lists' rebuilds and (steps, converged, residual)."""
     init_taichi("cpu", "f64", threads=threads)
     xy, r = xy0 / D, r / D
     mass = (r / 0.5) ** 2
     s = fire.allocate(xy, r, mass, fire.grid(xy, r, tuple(b / D for b in box)))
-    s.cpu = not launch_a_step
+    s.cpu, s.workers = not launch_a_step, workers or s.workers
     result = fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, tolerance=fire.TOLERANCE,
                           max_steps=fire.MAX_STEPS, grow_steps=fire.GROW_STEPS, grow_from=fire.GROW_FROM)
     return s.x.to_numpy(), int(s.flags[3]), result
@@ -47,6 +47,13 @@ def test_cpu_launches_of_many_steps_give_the_one_launch_a_step_packing():
     many, single = relax_on(2, xy0, r, box), relax_on(2, xy0, r, box, launch_a_step=True)
     np.testing.assert_array_equal(many[0], single[0])
     assert many[1:] == single[1:] and many[2][1]
+
+
+def test_more_workers_than_threads_wait_for_no_one_and_give_the_same_packing():
+    """Four tasks on one thread run one after the other: the first takes every item in order (a wait
+    is only on items taken before, by a running worker), the others find none left: no deadlock."""
+    xy0, r, box, _ = placement(seed=7)
+    np.testing.assert_array_equal(relax_on(1, xy0, r, box, workers=4)[0], relax_on(2, xy0, r, box)[0])
 
 
 def numpy_net_forces(xy, r, box):

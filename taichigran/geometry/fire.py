@@ -22,10 +22,10 @@ SKIN) are rebuilt only when a contact may be missing from them (twice the larges
 the last build, plus the radii's growth since, above 0.95 SKIN); each grain gathers its force from
 its list; the convergence test (then the packing is frozen), FIRE's dt and mixing, and the move. A GPU
 takes one launch a step (`step`, the rebuild in it); the CPU one launch for all the steps up to the
-host's next look or rebuild, one task a worker and a barrier between forces, control and move
-(`_steps`: a parallel loop a phase woke the pool's threads three times a step, and a second core
-gave nothing), the lists rebuilt between launches. The host looks every CHECK steps (progress with
-an ETA, stop). Deterministic: no floating-point atomics, each grain sums its own
+host's next look or rebuild, one task a worker taking the steps' forces, control, moves and check as
+items in order (`_steps`: a parallel loop a phase woke the pool's threads three times a step, and a
+second core gave nothing), the lists rebuilt between launches. The host looks every CHECK steps
+(progress with an ETA, stop). Deterministic: no floating-point atomics, each grain sums its own
 neighbours in list order, a cell's members sorted by index after an integer-atomic fill, sums per
 block of BLOCK grains then over the blocks in order; so a seed gives the same packing, bit for bit,
 whatever the thread count.
@@ -54,6 +54,7 @@ from taichigran.geometry.fire_kernels import (
     STEPS,
     STOPPED,
     SUMS,
+    SYNC,
     TAKEN,
     _forces,
     _step,
@@ -108,7 +109,7 @@ class Fields:
     cell_n [ncx ncy] and members cell_i [ncx ncy, cap] (cell cx ncy + cy); flags [4] (cell overflow,
     list overflow, rebuild now, rebuilds so far); per-block partial sums part [nb, 7] and largest
     squared displacements since the last build partd [nb]; the totals sums [7] and the FIRE state
-    ctl [12]; the CPU's launches of many steps (`_steps`) hand over through sync [4, 16] (a counter a
+    ctl [12]; the CPU's launches of many steps (`_steps`) hand over through sync [SYNC, 16] (a counter a
     cache line) and read step k's radius scale from scales [grow steps + 2] (`iterate` fills it)."""
     grid: Grid
     cpu: bool                                   # the host looks at the rebuild flag (a GPU: in the step)
@@ -153,7 +154,7 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
                cell_n=ti.field(ti.i32, shape=ncell), cell_i=ti.field(ti.i32, shape=(ncell, g.cap)),
                flags=ti.field(ti.i32, shape=4), part=ti.field(ti.f64, shape=(nb, SUMS)),
                partd=ti.field(ti.f64, shape=nb), sums=ti.field(ti.f64, shape=SUMS),
-               ctl=ti.field(ti.f64, shape=12), sync=ti.field(ti.i32, shape=(4, 16)))
+               ctl=ti.field(ti.f64, shape=12), sync=ti.field(ti.i32, shape=(SYNC, 16)))
     s.x.from_numpy(np.ascontiguousarray(xy, dtype=np.float64))
     s.r0.from_numpy(np.ascontiguousarray(r, dtype=np.float64))
     s.inv_m.from_numpy(np.ascontiguousarray(1 / mass, dtype=np.float64))

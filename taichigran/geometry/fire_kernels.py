@@ -16,6 +16,7 @@ from taichigran.backend import CPU_TASK
 SKIN = 0.15                # Verlet skin, in diameters D
 SLOTS = 16                 # neighbour-list slots per grain
 BLOCK = 128                # grains per block of the deterministic reductions
+ITEM = 4                   # blocks a work item of the CPU's launches of many steps (`_steps`)
 # FIRE parameters (Bitzek et al. 2006); time steps in units of sqrt(m_min / k)
 FIRE = {"dt0": 0.05, "dt_max": 0.5, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alpha0": 0.1,
         "f_alpha": 0.99}
@@ -24,8 +25,10 @@ POWER, F2, V2, FMAX, DISP2, CONTACTS, OVERLAP = range(7)
 SUMS = 7
 # entries of the device-side FIRE state `ctl`
 DT, ALPHA, SINCE, CV, CF, DT_MAX, DT_MIN, STOPPED, STEPS, RESIDUAL, SCALE_BUILT, R_MAX = range(12)
-# rows of `sync`, the CPU's launches of many steps (`_steps`): each counter a cache line of its own
-ARRIVED, FORCE_BLOCKS, MOVE_BLOCKS, TAKEN = range(4)
+# rows of `sync`, the CPU's launches of many steps (`_steps`), each counter on a cache line of its own:
+# items taken, force items done, steps controlled, move items done, steps checked, stop, steps taken
+CLAIMED, FORCED, CONTROLLED, MOVED, CHECKED, STOP, TAKEN = range(7)
+SYNC = 7
 
 
 @ti.func
@@ -273,61 +276,64 @@ def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64
 
 
 @ti.func
-def barrier(s: ti.template(), arrivals):
-    """Arrive, then wait until the workers have arrived `arrivals` times in all in this launch."""
-    ti.atomic_add(s.sync[ARRIVED, 0], 1)
-    while ti.atomic_add(s.sync[ARRIVED, 0], 0) < arrivals:
+def wait_for(s: ti.template(), counter, target) -> ti.i32:
+    """Spin until sync[counter] reaches `target` or the launch stops; returns whether it stopped."""
+    while ti.atomic_add(s.sync[counter, 0], 0) < target and ti.atomic_add(s.sync[STOP, 0], 0) == 0:
         pass
-
-
-@ti.func
-def take_blocks(s: ti.template(), counter, scale, forces: ti.template()):
-    """Take blocks from `counter` until none is left: their forces (`block_forces`), or their moves."""
-    b = ti.atomic_add(s.sync[counter, 0], 1)
-    while b < s.nb:
-        if ti.static(forces):
-            block_forces(s, b, scale)
-        else:
-            block_move(s, b)
-        b = ti.atomic_add(s.sync[counter, 0], 1)
+    return ti.atomic_add(s.sync[STOP, 0], 0)
 
 
 @ti.kernel
 def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_steps: ti.i32):
     """FIRE steps k0 ... k0 + count - 1 on the CPU in one launch, one task a worker (`s.workers`), the
-    lists up to date: each step the workers take the blocks' forces, worker 0 sums them and runs the
-    control (as `_step` does), the workers take the blocks' moves; a barrier after each of the three.
-    It ends early when the packing is relaxed or the next step needs new lists (flags[2], for the
-    host's `refresh`), which every worker finds alike from the blocks' displacements. The radius
-    scale of step k is scales[min(k, grow_steps + 1)]; sync[TAKEN, 0]: the steps it took."""
+    lists up to date. Each step is 2 ni + 2 items, taken in order from a counter: ni items of ITEM
+    blocks' forces, the control (the blocks' sums in order and `control`, as `_step` does), ni items
+    of ITEM blocks' moves, and the check whether the next step needs new lists. An item waits for the
+    items before it that it needs (the control for the forces, a move for the control, the check for
+    the moves, the next forces for the check), all taken earlier by running workers: no deadlock, and
+    one worker alone takes them in order. The launch stops when the packing is relaxed or the next
+    step needs new lists (flags[2], for the host's `refresh`). Step k's radius scale:
+    scales[min(k, grow_steps + 1)]; sync[TAKEN, 0]: the steps it took."""
     ti.loop_config(serialize=True)
-    for c in range(4):
+    for c in range(SYNC):
         s.sync[c, 0] = 0
     for w in range(s.workers * CPU_TASK):      # one task a worker (`backend.CPU_TASK`)
-        if w % CPU_TASK == 0:
-            k, arrivals = k0, 0
-            while k < k0 + count:
-                take_blocks(s, FORCE_BLOCKS, s.scales[ti.min(k, grow_steps + 1)], True)
-                arrivals += s.workers
-                barrier(s, arrivals)
-                if w == 0:
-                    totals(s)
-                    control(s, tolerance, k > grow_steps)
-                    s.sync[FORCE_BLOCKS, 0], s.sync[MOVE_BLOCKS, 0] = 0, 0
-                arrivals += s.workers
-                barrier(s, arrivals)
+        while w % CPU_TASK == 0:
+            item = ti.atomic_add(s.sync[CLAIMED, 0], 1)
+            ni = (s.nb + ITEM - 1) // ITEM
+            per = 2 * ni + 2
+            if item >= count * per:
+                break
+            j, r = item // per, item % per
+            k = k0 + j
+            if r < ni:                                 # blocks' forces, once step j - 1 is checked
+                if wait_for(s, CHECKED, j):
+                    break
+                for b in range(r * ITEM, ti.min(r * ITEM + ITEM, s.nb)):
+                    block_forces(s, b, s.scales[ti.min(k, grow_steps + 1)])
+                ti.atomic_add(s.sync[FORCED, 0], 1)
+            elif r == ni:                              # the control, once every block has its forces
+                if wait_for(s, FORCED, (j + 1) * ni):
+                    break
+                totals(s)
+                control(s, tolerance, k > grow_steps)
                 if s.ctl[STOPPED] != 0:
+                    ti.atomic_add(s.sync[STOP, 0], 1)
+                ti.atomic_add(s.sync[CONTROLLED, 0], 1)
+            elif r <= 2 * ni:                          # blocks' moves, once the control is done
+                if wait_for(s, CONTROLLED, j + 1):
                     break
-                take_blocks(s, MOVE_BLOCKS, 0.0, False)
-                arrivals += s.workers
-                barrier(s, arrivals)
-                k += 1
-                if w == 0:
-                    s.sync[TAKEN, 0] = k - k0
-                if rebuild_due(s, s.scales[ti.min(k, grow_steps + 1)]):
-                    if w == 0:
-                        s.flags[2] = 1
+                for b in range((r - ni - 1) * ITEM, ti.min((r - ni) * ITEM, s.nb)):
+                    block_move(s, b)
+                ti.atomic_add(s.sync[MOVED, 0], 1)
+            else:                                      # the check, once every block has moved
+                if wait_for(s, MOVED, (j + 1) * ni):
                     break
+                s.sync[TAKEN, 0] = j + 1
+                if rebuild_due(s, s.scales[ti.min(k + 1, grow_steps + 1)]):
+                    s.flags[2] = 1
+                    ti.atomic_add(s.sync[STOP, 0], 1)
+                ti.atomic_add(s.sync[CHECKED, 0], 1)
 
 
 @ti.kernel
