@@ -12,11 +12,11 @@ D = 0.7e-3
 
 
 def placement(side=9e-3, seed=5):
-    """About 500 grains of porous.toml's kind (radius spread 0.2, porosity 0.15), before relaxation."""
+    """About 180 grains (side 9 mm) of porous.toml's kind (radius spread 0.2, porosity 0.15), before relaxation."""
     return disorder._placement("random", side, side, D, 0.2, 0.15, np.random.default_rng(seed))
 
 
-def relax_on(threads, xy0, r, box, launch_a_step=False, workers=None):
+def relax_on(threads, xy0, r, box, launch_a_step=False, workers=None, **limits):
     """fire.iterate on `threads` CPU threads, lengths in D (`launch_a_step`: a GPU's loop, one launch
     a step that rebuilds its own lists, run on the CPU; `workers`: tasks of the CPU's launches, else
     one a thread); returns the positions, the lists' rebuilds and (steps, converged, residual)."""
@@ -25,8 +25,8 @@ def relax_on(threads, xy0, r, box, launch_a_step=False, workers=None):
     mass = (r / 0.5) ** 2
     s = fire.allocate(xy, r, mass, fire.grid(xy, r, tuple(b / D for b in box)))
     s.cpu, s.workers = not launch_a_step, workers or s.workers
-    result = fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, tolerance=fire.TOLERANCE,
-                          max_steps=fire.MAX_STEPS, grow_steps=fire.GROW_STEPS, grow_from=fire.GROW_FROM)
+    kw = dict(tolerance=fire.TOLERANCE, max_steps=fire.MAX_STEPS, grow_steps=fire.GROW_STEPS) | limits
+    result = fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, grow_from=fire.GROW_FROM, **kw)
     return s.x.to_numpy(), int(s.flags[3]), result
 
 
@@ -41,12 +41,27 @@ def test_same_packing_bit_for_bit_whatever_the_run_and_thread_count():
 
 
 def test_cpu_launches_of_many_steps_give_the_one_launch_a_step_packing():
-    """The CPU's launches (`_steps`: workers, barriers, lists rebuilt between launches) against the
+    """The CPU's launches (`_steps`: workers taking items, lists rebuilt between launches) against the
     GPU's loop run on the CPU (`_step`, its rebuild inside): the same packing, bit for bit."""
     xy0, r, box, _ = placement(seed=7)
     many, single = relax_on(2, xy0, r, box), relax_on(2, xy0, r, box, launch_a_step=True)
     np.testing.assert_array_equal(many[0], single[0])
     assert many[1:] == single[1:] and many[2][1]
+
+
+def test_many_items_a_phase_on_two_threads_give_the_one_launch_a_step_packing():
+    """About 1 400 grains: three force and three move items a step (the last one short), on two
+    threads with two and four workers, stopped by the tolerance in mid-launch and cut at a max_steps
+    that is not a multiple of the host's look: the same as one launch a step, bit for bit."""
+    xy0, r, box, _ = placement(side=25e-3)
+    cases = [dict(tolerance=0.05, grow_steps=100), dict(max_steps=437, grow_steps=100)]
+    for limits in cases:
+        single = relax_on(2, xy0, r, box, launch_a_step=True, **limits)
+        for workers in (2, 4):
+            many = relax_on(2, xy0, r, box, workers=workers, **limits)
+            np.testing.assert_array_equal(many[0], single[0])
+            assert many[1:] == single[1:]
+    assert single[2][0] == 437 and not single[2][1]               # the second case: cut, not relaxed
 
 
 def test_more_workers_than_threads_wait_for_no_one_and_give_the_same_packing():

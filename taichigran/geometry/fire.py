@@ -227,7 +227,7 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
         return grow_from + (1 - grow_from) * k / grow_steps if k <= grow_steps else 1.0
 
     s.scales = ti.field(ti.f64, shape=grow_steps + 2)
-    s.scales.from_numpy(np.array([scale_of(k) for k in range(grow_steps + 2)]))
+    s.scales.from_numpy(np.array([grow_from] + [scale_of(k) for k in range(1, grow_steps + 2)]))  # k >= 1
     k = 1
     while k <= max_steps:
         look = min(k + CHECK - 1 - (k - 1) % CHECK, max_steps)     # the host looks after this step
@@ -239,7 +239,7 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
         else:
             step(s, scale_of(k), scale_of(k + 1), tolerance, k > grow_steps)
             k += 1
-        if k > look or s.ctl[STOPPED]:
+        if k > look or (s.cpu and s.ctl[STOPPED]):  # a GPU reads back at the looks only
             ctl = s.ctl.to_numpy()
             _check_flags(s)
             report(look, expected if expected and look < expected else None,

@@ -293,7 +293,8 @@ def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_
     the moves, the next forces for the check), all taken earlier by running workers: no deadlock, and
     one worker alone takes them in order. The launch stops when the packing is relaxed or the next
     step needs new lists (flags[2], for the host's `refresh`). Step k's radius scale:
-    scales[min(k, grow_steps + 1)]; sync[TAKEN, 0]: the steps it took."""
+    scales[min(k, grow_steps + 1)]; sync[TAKEN, 0]: the steps it took to the end (a step whose
+    control stops the relaxation moves nothing and is not counted: `ctl[STEPS]` counts it)."""
     ti.loop_config(serialize=True)
     for c in range(SYNC):
         s.sync[c, 0] = 0
