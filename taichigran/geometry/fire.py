@@ -112,7 +112,7 @@ class Fields:
     ctl [12]; the CPU's launches of many steps (`_steps`) hand over through sync [SYNC, 16] (a counter a
     cache line) and read step k's radius scale from scales [grow steps + 2] (`iterate` fills it)."""
     grid: Grid
-    cpu: bool                                   # the host looks at the rebuild flag (a GPU: in the step)
+    cpu: bool                                   # launches of many steps (`_steps`); a GPU: one a step
     serial: bool                                # one CPU thread: the rebuild's loops on the launching one
     workers: int                                # the CPU's launches of many steps: a task each
     n: int
@@ -164,15 +164,10 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
     return s
 
 
-def step(s: Fields, scale: float, next_scale: float, tolerance: float, may_stop: bool):
-    """One FIRE step at radius scale `scale` in one launch (a GPU's; the CPU's take many, `_steps`):
-    the lists first if the step before found that a contact may be missing from them (on the CPU the
-    host reads that one flag: a launch of the rebuild's five parallel loops cost 0.5 ms even with
-    nothing to do; a GPU keeps them in the step, without a read-back), then forces, control, move and
-    the check for the step at `next_scale`."""
-    if s.cpu and s.flags[2]:                   # on a GPU the step itself rebuilds: no read-back
-        refresh(s, scale)
-    _step(s, scale, next_scale, tolerance, int(may_stop))
+def step(s: Fields, scale: float, tolerance: float, may_stop: bool):
+    """One FIRE step at radius scale `scale` in one launch, the lists rebuilt in it when a contact may
+    be missing from them (a GPU's loop: no read-back a step; the CPU's launches take many, `_steps`)."""
+    _step(s, scale, tolerance, int(may_stop))
 
 
 def build_lists(s: Fields, scale: float):
@@ -237,7 +232,7 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
             _steps(s, k, look - k + 1, tolerance, grow_steps)
             k += int(s.sync[TAKEN, 0])
         else:
-            step(s, scale_of(k), scale_of(k + 1), tolerance, k > grow_steps)
+            step(s, scale_of(k), tolerance, k > grow_steps)
             k += 1
         if k > look or (s.cpu and s.ctl[STOPPED]):  # a GPU reads back at the looks only
             ctl = s.ctl.to_numpy()

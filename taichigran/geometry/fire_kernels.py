@@ -1,7 +1,7 @@
 """The kernels of the FIRE relaxation (`geometry.fire`, which holds the fields and the host's loop):
 the cell and Verlet lists, the forces and their deterministic sums, FIRE's controller and the move,
-`_step`, a whole FIRE step in one launch (a GPU's), and `_steps`, the CPU's launches of many steps
-(`refresh` before either when the lists need rebuilding).
+`_step`, a whole FIRE step in one launch, its lists rebuilt in it (a GPU's), and `_steps`, the CPU's
+launches of many steps (`refresh` before one when the lists need rebuilding).
 
 Lengths in D, k = 1 (`geometry.fire`). Deterministic: no floating-point atomics, each grain sums its
 own neighbours in list order, a cell's members sorted by index after an integer-atomic fill, sums per
@@ -250,14 +250,11 @@ def rebuild_lists(s: ti.template(), scale):
 
 
 @ti.kernel
-def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
-    """One FIRE step in one launch, its lists up to date: the forces and their sums (`_forces`), the
-    control and the move (`_fire`), then whether the next step (radius scale `next_scale`) needs
-    new lists (`rebuild_wanted`: flags[2], which the host looks at before it, `fire.step`). With
-    `s.serial` (one CPU thread) the loops run on the launching thread: no job for the pool's worker.
-    On a GPU (not `s.cpu`) the lists are rebuilt here first, as needed (`rebuild_lists`)."""
-    if ti.static(not s.cpu):
-        rebuild_lists(s, scale)
+def _step(s: ti.template(), scale: ti.f64, tolerance: ti.f64, may_stop: ti.i32):
+    """One FIRE step in one launch (a GPU's loop, `fire.step`): the lists rebuilt first if a contact
+    may be missing from them (`rebuild_lists`), the forces and their sums (`_forces`), the control and
+    the move (`_fire`)."""
+    rebuild_lists(s, scale)
     ti.loop_config(serialize=s.serial)
     for b in range(s.nb):
         block_forces(s, b, scale)
@@ -269,10 +266,6 @@ def _step(s: ti.template(), scale: ti.f64, next_scale: ti.f64, tolerance: ti.f64
     for b in range(s.nb):
         if s.ctl[STOPPED] == 0:
             block_move(s, b)
-    if ti.static(s.cpu):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            rebuild_wanted(s, next_scale)
 
 
 @ti.func
