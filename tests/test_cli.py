@@ -97,13 +97,19 @@ def test_ctrl_c_while_starting_is_one_line(tmp_path):
 
 
 def test_ctrl_c_soon_after_the_start_is_one_line(tmp_path):
-    """A real SIGINT half a second in: still importing on most machines, else running; either way."""
-    proc = subprocess.Popen([sys.executable, "-m", "taichigran", "rte", str(tmp_path / "rte.png")],
-                            stderr=subprocess.PIPE, text=True)
+    """A real SIGINT half a second in: still importing on most machines, else running; either way.
+    A scene run (several seconds, pictures included) so that a loaded machine waking this test late
+    still interrupts it: one line for the interrupt (after the header, if it came), no traceback, and
+    the run folder whole (its summary written) or absent."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "taichigran", "scene", "rigid.toml", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    err = proc.communicate(timeout=60)[1].strip().splitlines()
-    assert proc.returncode == 130 and len(err) == 1 and "Traceback" not in err[0], err
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("taichigran: interrupted"), err
+    assert not out.exists() or (out / "summary.json").exists()
 
 
 def test_a_closed_stdout_is_no_traceback(tmp_path):

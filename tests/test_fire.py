@@ -71,6 +71,28 @@ def test_more_workers_than_threads_wait_for_no_one_and_give_the_same_packing():
     np.testing.assert_array_equal(relax_on(1, xy0, r, box, workers=4)[0], relax_on(2, xy0, r, box)[0])
 
 
+def test_a_relaxed_packing_relaxes_again_the_same_on_both_loops():
+    """A second `iterate` on the same fields, to a tighter tolerance after a loose one has stopped the
+    first: the controller starts anew (running, no steps counted) on the CPU's launches and on the
+    GPU's loop alike, so both move the grains the same, bit for bit."""
+    xy0, r, box, _ = placement(seed=7)
+    init_taichi("cpu", "f64", threads=2)
+    xy, r = xy0 / D, r / D
+    mass = (r / 0.5) ** 2
+    runs = []
+    for launch_a_step in (False, True):
+        s = fire.allocate(xy, r, mass, fire.grid(xy, r, tuple(b / D for b in box)))
+        s.cpu = not launch_a_step
+        stages = [fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, tolerance=tol,
+                               max_steps=fire.MAX_STEPS, grow_steps=100, grow_from=fire.GROW_FROM)
+                  for tol in (0.05, 1e-4)]
+        runs.append((s.x.to_numpy(), stages))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1]
+    (first, _, _), (second, converged, residual) = runs[0][1]
+    assert converged and residual < 1e-4 and 0 < second and first > 100
+
+
 def numpy_net_forces(xy, r, box):
     """[N, 2] net force on each grain (k = 1, lengths in D) from every overlapping pair and wall, by a
     KD-tree over all pairs; and the overlaps of the pairs."""

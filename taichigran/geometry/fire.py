@@ -199,9 +199,10 @@ class Control:
         self.since_negative = 0
 
     def load(self, s: Fields):
-        """Start the device's controller in `s` from this state."""
+        """Start the device's controller in `s` from this state, running and with no steps counted
+        (a `Fields` relaxed before relaxes again)."""
         for key, value in ((DT, self.dt), (ALPHA, self.alpha), (SINCE, self.since_negative),
-                           (DT_MAX, self.dt_max), (DT_MIN, self.dt_min)):
+                           (DT_MAX, self.dt_max), (DT_MIN, self.dt_min), (STOPPED, 0), (STEPS, 0)):
             s.ctl[key] = value
 
 
