@@ -1,6 +1,7 @@
 """A sweep stops when asked (issue 11, item 2): Ctrl-C (SIGINT to the process group) ends its worker
 processes within seconds and keeps the finished points, and a rerun resumes; the workers never outlive
 their parent (kill -9). Real `python -m taichigran sweep` processes on tiny points."""
+import hashlib
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from taichigran.pipeline import sweep as sweep_mod
+from taichigran.pipeline.pool import STOP_WAIT, WorkerPool
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="reads process states from /proc")
 
@@ -39,7 +41,8 @@ def start_sweep(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(f'scene = "tiny.toml"\nout = "{tmp_path / "out"}"\nfit = false\n'
                     f'[grid]\n"run.duration" = [{durations}]\n')
-    env = dict(os.environ, TAICHIGRAN_CACHE=str(tmp_path / "cache"))
+    env = dict(os.environ, TAICHIGRAN_CACHE=str(tmp_path / "cache"),
+               TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / "ticache"))   # Taichi's kernel cache, cold
     proc = subprocess.Popen([sys.executable, "-m", "taichigran", "sweep", str(path), "--workers", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True)
@@ -73,6 +76,12 @@ def summaries(out: Path) -> dict:
     return {p.parent.name: p.stat().st_mtime_ns for p in (out / "points").glob("*/summary.json")}
 
 
+def cache_unlocked(tmp_path: Path) -> bool:
+    """No lock file left in the sweep's Taichi kernel cache (a worker killed while Taichi wrote it left
+    one, and every later process warned and recompiled)."""
+    return not list((tmp_path / "ticache").rglob("*.lock"))
+
+
 def end_group(pgid: int) -> None:
     try:
         os.killpg(pgid, signal.SIGKILL)
@@ -91,6 +100,7 @@ def test_ctrl_c_stops_the_workers_and_a_rerun_resumes(tmp_path, monkeypatch):
             pytest.fail("the sweep still runs 15 s after Ctrl-C")
         assert proc.returncode == 130 and "Traceback" not in err, err
         assert wait_for(lambda: not processes(pgrp=proc.pid), 5), "worker processes outlived Ctrl-C"
+        assert cache_unlocked(tmp_path)
     finally:
         end_group(proc.pid)
     done = summaries(out)
@@ -113,5 +123,28 @@ def test_the_workers_exit_when_the_parent_is_killed(tmp_path):
         proc.wait()
         alive = lambda: [p for p in workers if p in processes(pgrp=proc.pid)]
         assert wait_for(lambda: not alive(), 10), f"workers {alive()} outlived their parent"
+        assert cache_unlocked(tmp_path)
     finally:
         end_group(proc.pid)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (s), from /proc."""
+    fields = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_a_worker_deaf_to_sigterm_inside_a_long_call_is_killed_soon():
+    """A worker inside one long call into C (as inside a Taichi launch) cannot run its SIGTERM handler
+    until the call returns; `stop` ends it anyway, STOP_WAIT seconds later."""
+    pool = WorkerPool(1)
+    pool.executor.submit(hashlib.pbkdf2_hmac, "sha256", b"grains", b"salt", 10 ** 9)   # minutes
+    workers = list(pool.executor._processes.values())
+    try:
+        assert wait_for(lambda: cpu_seconds(workers[0].pid) > 1.0, 60), "the worker never started its call"
+        t0 = time.monotonic()
+        pool.stop()
+        assert not workers[0].is_alive() and time.monotonic() - t0 < STOP_WAIT + 5
+    finally:
+        for w in workers:
+            w.kill()

@@ -8,6 +8,13 @@ the tasks not started and terminates the workers: a point cut short writes no re
 it again. A worker whose parent dies (kill -9, out of memory)
 exits too: on Linux the kernel sends it SIGTERM (prctl PR_SET_PDEATHSIG), and everywhere a thread
 polls the parent's pid. Workers are spawned, not forked: Taichi's state is per process.
+
+A worker ends on SIGTERM from a Python handler, which runs between two steps of the interpreter, never
+inside a call into Taichi: Taichi writes its kernel cache under a lock file (ti.init saves what the
+previous point compiled), and a worker killed in that write left the lock behind, so every later
+Taichi process on the machine warned and compiled all its kernels again. A worker inside a long
+launch cannot run the handler until the launch ends; `stop` kills it after STOP_WAIT seconds (it is
+then computing, not writing the cache).
 """
 from __future__ import annotations
 
@@ -23,6 +30,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 PR_SET_PDEATHSIG = 1          # linux/prctl.h
 PARENT_POLL = 0.5             # s between a worker's looks at its parent
+STOP_WAIT = 3.0               # s a stopped worker has to end on SIGTERM before SIGKILL
 
 
 class WorkerPool:
@@ -50,13 +58,19 @@ class WorkerPool:
             self.stop()
 
     def stop(self) -> None:
-        """Cancel the tasks not started and end the workers now (Python < 3.14 has no public way)."""
+        """Cancel the tasks not started and end the workers now (Python < 3.14 has no public way): SIGTERM,
+        then SIGKILL to a worker still alive STOP_WAIT seconds later (one inside a long Taichi launch,
+        where its handler cannot run)."""
         workers = list((getattr(self.executor, "_processes", None) or {}).values())
         for w in workers:
             w.terminate()
         self.executor.shutdown(wait=False, cancel_futures=True)
+        end = time.monotonic() + STOP_WAIT
         for w in workers:
-            w.join(timeout=5)
+            w.join(timeout=max(end - time.monotonic(), 0.0))
+            if w.is_alive():
+                w.kill()
+                w.join(timeout=STOP_WAIT)
 
 
 @contextlib.contextmanager
@@ -77,6 +91,7 @@ def _worker_start(parent: int) -> None:
     """In each worker, first: Ctrl-C is the parent's to handle (one held back since the start is dropped
     here); exit when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _exit_now)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if sys.platform.startswith("linux"):
@@ -85,7 +100,13 @@ def _worker_start(parent: int) -> None:
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="parent-watch").start()
 
 
+def _exit_now(signum, frame) -> None:
+    """SIGTERM: exit at once, no clean-up (a point cut short writes no record), between the interpreter's
+    steps of the main thread, so never in the middle of Taichi's cache write."""
+    os._exit(1)
+
+
 def _watch_parent(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(PARENT_POLL)
-    os._exit(1)
+    os.kill(os.getpid(), signal.SIGTERM)   # ends the worker in its main thread (`_exit_now`)
