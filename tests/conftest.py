@@ -1,5 +1,7 @@
 """Shared helpers: small scenes built in code (SI units), run on Taichi's CPU arch."""
 import copy
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +10,16 @@ import taichi as ti
 from taichigran.config import scene as scene_mod
 from taichigran.simulation import kernels
 from taichigran.simulation.solver import Solver
+
+
+def pytest_configure(config):
+    """Each pytest-xdist worker, and the processes its tests start, keeps a Taichi kernel cache of its own
+    (kept between runs): Taichi locks its cache while it saves it and, when another process holds the
+    lock for 0.2 s, gives up with a warning on stderr, which a test reading a subprocess's stderr sees."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker and "TI_OFFLINE_CACHE_FILE_PATH" not in os.environ:
+        os.environ["TI_OFFLINE_CACHE_FILE_PATH"] = str(Path.home() / ".cache" / "taichi" / f"ticache-tests-{worker}")
+
 
 BASE = {
     "name": "test",
