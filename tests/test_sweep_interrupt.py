@@ -145,6 +145,18 @@ def test_a_worker_deaf_to_sigterm_inside_a_long_call_is_killed_soon():
         t0 = time.monotonic()
         pool.stop()
         assert not workers[0].is_alive() and time.monotonic() - t0 < STOP_WAIT + 5
+        assert workers[0].exitcode == -signal.SIGKILL                    # the handler never ran
     finally:
         for w in workers:
             w.kill()
+
+
+def test_an_idle_worker_ends_through_its_handler():
+    """A worker waiting for its next task (its start-up done: it ran one) ends on SIGTERM through its
+    handler (exit code 1; the signal's default action would give -SIGTERM), at once."""
+    pool = WorkerPool(1)
+    assert list(pool.map_unordered(abs, [-1])) == [1]
+    workers = list(pool.executor._processes.values())
+    t0 = time.monotonic()
+    pool.stop()
+    assert [w.exitcode for w in workers] == [1] and time.monotonic() - t0 < STOP_WAIT

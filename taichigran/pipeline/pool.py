@@ -12,12 +12,14 @@ polls the parent's pid. Workers are spawned, not forked: Taichi's state is per p
 A worker ends on SIGTERM from a Python handler, which runs between two steps of the interpreter, never
 inside a call into Taichi: Taichi writes its kernel cache under a lock file (ti.init saves what the
 previous point compiled), and a worker killed in that write left the lock behind, so every later
-Taichi process on the machine warned and compiled all its kernels again. A worker inside a long
-launch cannot run the handler until the launch ends; `stop` kills it after STOP_WAIT seconds (it is
-then computing, not writing the cache).
+Taichi process on the machine warned and compiled all its kernels again. As a worker exits, SIGTERM
+is ignored (Python resets the handler, and Taichi then saves its cache as its objects go). A worker
+inside a long launch cannot run the handler until the launch ends; `stop`, or the parent-watch thread
+of an orphan, ends it STOP_WAIT seconds later (it is then computing, not writing the cache).
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import multiprocessing
@@ -92,6 +94,8 @@ def _worker_start(parent: int) -> None:
     here); exit when the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_now)
+    atexit.register(signal.signal, signal.SIGTERM, signal.SIG_IGN)   # Python resets it as it exits, then
+    # Taichi saves its cache as its objects go: SIGTERM ignored there (`stop` kills after STOP_WAIT)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if sys.platform.startswith("linux"):
@@ -109,4 +113,6 @@ def _exit_now(signum, frame) -> None:
 def _watch_parent(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(PARENT_POLL)
-    os.kill(os.getpid(), signal.SIGTERM)   # ends the worker in its main thread (`_exit_now`)
+    os.kill(os.getpid(), signal.SIGTERM)   # ends the worker in its main thread (`_exit_now`) ...
+    time.sleep(STOP_WAIT)                  # ... or, inside a long launch (no cache write then), here
+    os._exit(1)
