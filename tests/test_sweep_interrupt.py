@@ -73,7 +73,10 @@ def wait_for(condition, timeout: float) -> bool:
 
 
 def summaries(out: Path) -> dict:
-    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "points").glob("*/summary.json")}
+    """The finished points (their record, point.json, written last) and their summary.json's mtime (a
+    point cut short between the two counts as not finished, and a rerun runs it again)."""
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "points").glob("*/summary.json")
+            if (p.parent / "point.json").is_file()}
 
 
 def cache_unlocked(tmp_path: Path) -> bool:
