@@ -16,17 +16,29 @@ def placement(side=9e-3, seed=5):
     return disorder._placement("random", side, side, D, 0.2, 0.15, np.random.default_rng(seed))
 
 
-def relax_on(threads, xy0, r, box, launch_a_step=False, workers=None, **limits):
-    """fire.iterate on `threads` CPU threads, lengths in D (`launch_a_step`: a GPU's loop, one launch
-    a step that rebuilds its own lists, run on the CPU; `workers`: tasks of the CPU's launches, else
-    one a thread); returns the positions, the lists' rebuilds and (steps, converged, residual)."""
+def fields_on(threads, xy0, r, box, launch_a_step=False, workers=None):
+    """Fields for fire.iterate on `threads` CPU threads, lengths in D (`launch_a_step`: a GPU's loop,
+    one launch a step that rebuilds its own lists, run on the CPU; `workers`: tasks of the CPU's
+    launches, else one a thread); returns them and the masses."""
     init_taichi("cpu", "f64", threads=threads)
     xy, r = xy0 / D, r / D
     mass = (r / 0.5) ** 2
     s = fire.allocate(xy, r, mass, fire.grid(xy, r, tuple(b / D for b in box)))
     s.cpu, s.workers = not launch_a_step, workers or s.workers
+    return s, mass
+
+
+def iterate(s, mass, **limits):
+    """fire.iterate from a fresh controller, the defaults but `limits`; returns (steps, converged, residual)."""
     kw = dict(tolerance=fire.TOLERANCE, max_steps=fire.MAX_STEPS, grow_steps=fire.GROW_STEPS) | limits
-    result = fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, grow_from=fire.GROW_FROM, **kw)
+    return fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, grow_from=fire.GROW_FROM, **kw)
+
+
+def relax_on(threads, xy0, r, box, launch_a_step=False, workers=None, **limits):
+    """`fields_on` then `iterate`; returns the positions, the lists' rebuilds and (steps, converged,
+    residual)."""
+    s, mass = fields_on(threads, xy0, r, box, launch_a_step, workers)
+    result = iterate(s, mass, **limits)
     return s.x.to_numpy(), int(s.flags[3]), result
 
 
@@ -76,16 +88,10 @@ def test_a_relaxed_packing_relaxes_again_the_same_on_both_loops():
     first: the controller starts anew (running, no steps counted) on the CPU's launches and on the
     GPU's loop alike, so both move the grains the same, bit for bit."""
     xy0, r, box, _ = placement(seed=7)
-    init_taichi("cpu", "f64", threads=2)
-    xy, r = xy0 / D, r / D
-    mass = (r / 0.5) ** 2
     runs = []
     for launch_a_step in (False, True):
-        s = fire.allocate(xy, r, mass, fire.grid(xy, r, tuple(b / D for b in box)))
-        s.cpu = not launch_a_step
-        stages = [fire.iterate(s, fire.Control(float(mass.min())), lambda *a: None, tolerance=tol,
-                               max_steps=fire.MAX_STEPS, grow_steps=100, grow_from=fire.GROW_FROM)
-                  for tol in (0.05, 1e-4)]
+        s, mass = fields_on(2, xy0, r, box, launch_a_step)
+        stages = [iterate(s, mass, tolerance=tol, grow_steps=100) for tol in (0.05, 1e-4)]
         runs.append((s.x.to_numpy(), stages))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1]

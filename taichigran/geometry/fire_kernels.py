@@ -89,13 +89,6 @@ def rebuild_due(s: ti.template(), scale) -> ti.i32:
 
 
 @ti.func
-def rebuild_wanted(s: ti.template(), scale):
-    """Set flags[2] if a contact may be missing from the lists (`rebuild_due`)."""
-    if rebuild_due(s, scale):
-        s.flags[2] = 1
-
-
-@ti.func
 def fill_cell(s: ti.template(), i):
     """Grain i into its cell (an integer atomic: the same set whatever the order)."""
     cx, cy = cell_of(s, s.x[i])
@@ -228,7 +221,8 @@ def rebuild_lists(s: ti.template(), scale):
     thread): whether to rebuild, then, when asked, the cell and Verlet lists."""
     ti.loop_config(serialize=True)
     for _ in range(1):
-        rebuild_wanted(s, scale)
+        if rebuild_due(s, scale):
+            s.flags[2] = 1
     ti.loop_config(serialize=s.serial)
     for c in range(s.ncell * s.flags[2]):
         s.cell_n[c] = 0
