@@ -146,8 +146,8 @@ def test_a_worker_deaf_to_sigterm_inside_a_long_call_is_killed_soon():
     try:
         assert wait_for(lambda: cpu_seconds(workers[0].pid) > 1.0, 60), "the worker never started its call"
         t0 = time.monotonic()
-        pool.stop()
-        assert not workers[0].is_alive() and time.monotonic() - t0 < STOP_WAIT + 5
+        pool.stop()                        # (the executor's own thread may reap the worker first: a moment)
+        assert wait_for(lambda: not workers[0].is_alive(), 2) and time.monotonic() - t0 < STOP_WAIT + 5
         assert workers[0].exitcode == -signal.SIGKILL                    # the handler never ran
     finally:
         for w in workers:
@@ -162,4 +162,5 @@ def test_an_idle_worker_ends_through_its_handler():
     workers = list(pool.executor._processes.values())
     t0 = time.monotonic()
     pool.stop()
-    assert [w.exitcode for w in workers] == [1] and time.monotonic() - t0 < STOP_WAIT
+    assert wait_for(lambda: not workers[0].is_alive(), 1) and time.monotonic() - t0 < STOP_WAIT
+    assert [w.exitcode for w in workers] == [1]
