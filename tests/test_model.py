@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from conftest import make_scene
 
+from taichigran.geometry import disorder
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
 from taichigran.pipeline.run_scene import run_scene, simulate
@@ -117,3 +118,32 @@ def test_absorbing_boundary_follows_vacancies_to_the_outermost_grain():
             ends = np.nonzero(row == r)[0]
             for end in (ends[np.argmin(x[ends])], ends[np.argmax(x[ends])]):
                 assert m.damping[end, 0] >= m.dashpot_coefficient     # normal dashpot along x
+
+
+@pytest.mark.parametrize("kind", ["vacancies", "random"])
+def test_the_contact_table_holds_each_contact_from_both_sides(kind):
+    """Every contact (i, j) sits once in i's slots and once in j's, with opposite unit normals along
+    x_j - x_i and its rest overlap; a lattice's slot s is the direction s x 60 degrees."""
+    if kind == "vacancies":
+        p = packing_mod.hexagonal(12e-3, 12e-3, D, vacancy_fraction=0.1, seed=2)
+    else:
+        p = disorder.generate("random", 12e-3, 12e-3, D, radius_spread=0.2, seed=4)
+    neighbour, normal, overlap, lattice = model_mod.contact_table(p, initial_overlap=1e-9)
+    assert lattice == (kind == "vacancies")
+    grain, slot = np.nonzero(neighbour >= 0)
+    other = neighbour[grain, slot]
+    assert len(grain) == 2 * len(p.contacts)
+    pairs = {(a, b) for a, b in p.contacts}
+    assert all((min(a, b), max(a, b)) in pairs for a, b in zip(grain, other))
+    assert len(set(zip(grain, other))) == len(grain)     # each way round once
+    d = p.xy[other] - p.xy[grain]
+    assert np.allclose(normal[grain, slot], d / np.linalg.norm(d, axis=1)[:, None], atol=1e-12)
+    back = {(a, b): (s, n) for a, b, s, n in zip(grain, other, slot, normal[grain, slot])}
+    assert all(np.array_equal(back[(b, a)][1], -n) for a, b, _, n in zip(grain, other, slot, normal[grain, slot]))
+    ov = dict(zip(map(tuple, p.contacts), p.overlap))
+    assert np.allclose(overlap[grain, slot], [ov[(min(a, b), max(a, b))] + 1e-9 for a, b in zip(grain, other)],
+                       rtol=0, atol=1e-15)
+    if lattice:
+        angle = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360
+        assert np.allclose(angle, 60 * slot, atol=1e-6)
+    assert np.all(normal[neighbour < 0] == 0) and np.all(overlap[neighbour < 0] == 0)

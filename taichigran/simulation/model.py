@@ -286,45 +286,39 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
     and whether the packing is a triangular lattice (with vacancies or not): then slot s holds the
     neighbour in direction s x 60 degrees, so the kernels know every normal at compile time."""
     n, (i, j) = packing.n, packing.contacts.T
-    both_i, both_j = np.concatenate([i, j]), np.concatenate([j, i])
-    both_ov = np.concatenate([packing.overlap, packing.overlap])
     d = packing.xy[j] - packing.xy[i]
-    length = np.linalg.norm(d, axis=1)
-    d, length = np.concatenate([d, -d]), np.concatenate([length, length])   # x_i - x_j = -(x_j - x_i)
-    code, lattice = _directions(d, both_i, n)
-    if lattice:
-        slots, slot = 6, code
-    else:                                  # slots in the order of the contact list, per grain
-        order = np.argsort(both_i, kind="stable")
-        both_i, both_j, both_ov, d, length = (x[order] for x in (both_i, both_j, both_ov, d, length))
-        counts = np.bincount(both_i, minlength=n)
-        slots = max(int(counts.max()) if len(counts) else 0, 1)
-        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        slot = np.arange(len(both_i)) - start[both_i]
-    at = both_i * slots + slot             # flat index of (grain, slot)
-    del both_i, slot, code
+    d /= np.linalg.norm(d, axis=1)[:, None]            # unit normals i -> j; j -> i is their negative
+    at, slots, lattice = _slots(d, i, j, n)             # flat indices (grain, slot) of i -> j, j -> i
     neighbour = np.full(n * slots, -1, np.int32)
-    neighbour[at] = both_j
-    d /= length[:, None]                   # the unit normals, in place
     normal = np.zeros((n * slots, 2))
-    normal[at] = d
-    del d, length
     overlap = np.zeros(n * slots)
-    overlap[at] = both_ov + initial_overlap
-    neighbour, normal, overlap = neighbour.reshape(n, slots), normal.reshape(n, slots, 2), overlap.reshape(n, slots)
-    return neighbour, normal, overlap, lattice
+    for way, (other, unit) in enumerate(((j, d), (i, -d))):
+        neighbour[at[way]] = other
+        normal[at[way]] = unit
+        overlap[at[way]] = packing.overlap + initial_overlap
+    return neighbour.reshape(n, slots), normal.reshape(n, slots, 2), overlap.reshape(n, slots), lattice
 
 
-def _directions(d: np.ndarray, both_i: np.ndarray, n: int):
-    """The direction code round(angle / 60 deg) mod 6 of each rest vector d [2M, 2], and whether the
-    contacts are those of a triangular lattice: every angle a multiple of 60 degrees (to 1e-9) and one
-    neighbour per direction and grain."""
+def _slots(d: np.ndarray, i: np.ndarray, j: np.ndarray, n: int):
+    """Where each contact (i, j) [M] with unit normal d [M, 2] sits in the table, both ways round: (the
+    flat indices grain S + slot of i -> j and of j -> i [2, M], S, whether a triangular lattice). A
+    lattice: every angle a multiple of 60 degrees (to 1e-9) and one neighbour per direction and grain;
+    the slot is the direction round(angle / 60 deg) mod 6 (the way back: + 3). Else the slots in the
+    order of the contact list, per grain."""
     angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
     nearest = np.rint(angle)
     code = nearest.astype(np.int64) % 6
-    lattice = bool(len(code)) and bool(np.all(np.abs(angle - nearest) <= 1e-9)) \
-        and np.bincount(both_i * 6 + code, minlength=6 * n).max() == 1
-    return code, lattice
+    at = np.stack([i * 6 + code, j * 6 + (code + 3) % 6])
+    if len(code) and np.all(np.abs(angle - nearest) <= 1e-9) and np.bincount(at.ravel(), minlength=6 * n).max() == 1:
+        return at, 6, True
+    both = np.concatenate([i, j])
+    order = np.argsort(both, kind="stable")
+    counts = np.bincount(both, minlength=n)
+    slots = max(int(counts.max()) if len(counts) else 0, 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    at = np.empty(len(both), np.int64)
+    at[order] = both[order] * slots + np.arange(len(both)) - start[both[order]]
+    return at.reshape(2, -1), slots, False
 
 
 def _boundary(scene, packing: Packing, mass: np.ndarray, lattice: bool, layer_ext):
