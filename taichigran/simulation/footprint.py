@@ -11,7 +11,8 @@ lattice; r = 4 or 8 bytes a real in the run's precision), as measured and modell
                                         the boundary arrays; the packing and its contacts
               + 24 S + 24 z + 64        compressed hertz packings: the springs k_n, k_t, k_g per slot and
                                         per contact, the wall stiffness and overlap per edge
-    set-up    the larger of 120 z       the contact table while it is built (both sides of every contact)
+    set-up    the larger of 56 z        the contact table while it is built (each contact once, then
+                                        scattered both ways: `model.contact_table`)
               and 850 z r_k             omega_max by ARPACK (the sparse matrix, up to spectrum.EXACT_UP_TO;
                                         r_k = 2.25 with tangential springs), else 120 (Lanczos fields)
     state     4 S + r (7 + ...)         the Taichi fields of the time step (fields.ModelFields, state.State;
@@ -41,6 +42,7 @@ from taichigran.simulation.spectrum import EXACT_PER_REALISATION, EXACT_UP_TO
 
 BASE = 220e6                   # bytes: the interpreter with NumPy, SciPy and Taichi (measured: 199-218 MB)
 RANDOM_SLOTS, RANDOM_CONTACTS = 7, 2.2      # contact slots and contacts a grain of a random packing
+TABLE = 56                     # bytes a contact while the contact table is built (measured: 56)
 PRESSED = 64                   # bytes a grain: a compressed packing's wall stiffness and overlap per edge
 GB = 1e9
 
@@ -84,7 +86,7 @@ def estimate(scene) -> Footprint:
     per_contact = scene.material.contact_law == "hertz" and scene.packing.kind != "hexagonal"
     model = 153 + 40 * slots + ((24 * slots + 24 * contacts + PRESSED) if per_contact else 0)
     merge = model if scene.run.realisations > 1 else 0      # the realisations, then merged
-    memory = {"model": n * model, "setup": n * (max(120 * contacts, spectrum) + merge),
+    memory = {"model": n * model, "setup": n * (max(TABLE * contacts, spectrum) + merge),
               "state": n * (4 * slots + r * (7 + (2 * slots if slots != 6 else 0) + (6 if rotation else 0)
                                              + (4 if scene.boundary.kind != "free" else 0)
                                              + (3 * slots if per_contact else 0))),
