@@ -1,4 +1,5 @@
 """Packing, model and the optional physics a scene can switch on (rotation, compression-only contacts)."""
+import dataclasses
 import math
 
 import numpy as np
@@ -146,4 +147,18 @@ def test_the_contact_table_holds_each_contact_from_both_sides(kind):
     if lattice:
         angle = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360
         assert np.allclose(angle, 60 * slot, atol=1e-6)
+    else:                                                # slots in the order of the contact list
+        c = p.contacts
+        both, ends = np.concatenate([c[:, 0], c[:, 1]]), np.concatenate([c[:, 1], c[:, 0]])
+        assert np.array_equal(neighbour[neighbour >= 0], ends[np.argsort(both, kind="stable")])
     assert np.all(normal[neighbour < 0] == 0) and np.all(overlap[neighbour < 0] == 0)
+
+
+def test_a_lattice_with_a_second_neighbour_in_one_direction_is_not_a_lattice():
+    row = packing_mod.hexagonal(5 * D, D, D)                     # one row of five grains
+    assert model_mod.contact_table(row)[3]
+    extra = dataclasses.replace(row, contacts=np.vstack([row.contacts, [0, 2]]),
+                                overlap=np.append(row.overlap, -D))
+    neighbour, _, _, lattice = model_mod.contact_table(extra)
+    assert not lattice                                           # grain 0 has two neighbours along +x
+    assert neighbour.tolist()[0] == [1, 2, -1]                   # slots in contact-list order; grain 2 has 3

@@ -302,9 +302,9 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
 def _slots(d: np.ndarray, i: np.ndarray, j: np.ndarray, n: int):
     """Where each contact (i, j) [M] with unit normal d [M, 2] sits in the table, both ways round: (the
     flat indices grain S + slot of i -> j and of j -> i [2, M], S, whether a triangular lattice). A
-    lattice: every angle a multiple of 60 degrees (to 1e-9) and one neighbour per direction and grain;
-    the slot is the direction round(angle / 60 deg) mod 6 (the way back: + 3). Else the slots in the
-    order of the contact list, per grain."""
+    lattice: every angle a multiple of 60 degrees (to 1e-9; tested on i -> j, j -> i being its negative)
+    and one neighbour per direction and grain; the slot is the direction round(angle / 60 deg) mod 6
+    (the way back: + 3). Else the slots in the order of the contact list, per grain."""
     angle = np.arctan2(d[:, 1], d[:, 0]) / (np.pi / 3)
     nearest = np.rint(angle)
     code = nearest.astype(np.int64) % 6
