@@ -127,8 +127,6 @@ class Checkpoints:
                     raise UserError(f"{path}: a checkpoint of another run set-up ({key}: {meta.get(key)!r} there, "
                                     f"{self.identity[key]!r} here); run without --resume")
             start = Snapshot(meta["step"], groups["state"], groups["record"])
-        if self.interval > 0:
-            solver.snapshot(0)             # the field readers compile on first use: here, not in the loop
         self.last = time.monotonic()
         return {"start": start, "on_stop": self.on_stop if self.interval > 0 else None,
                 "progress": lambda n, total: progress(n, total, self.progress_note())}
