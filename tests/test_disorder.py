@@ -1,5 +1,7 @@
 """Disordered packings (taichigran.geometry.disorder, .fire): targets, equilibrium, determinism, cache,
 errors, verb, and the FIRE kernels and controller alone."""
+import json
+
 import numpy as np
 import pytest
 from conftest import make_scene
@@ -10,6 +12,8 @@ from taichigran.errors import UserError
 from taichigran.geometry import disorder, fire, fire_kernels
 from taichigran.geometry import packing as packing_mod
 from taichigran.geometry.build import build_packing
+from taichigran.pipeline.run_scene import run_scene
+from taichigran.pipeline.summary import format_summary
 
 D = 0.7e-3
 
@@ -103,6 +107,35 @@ def test_a_packing_too_loose_to_jam_is_a_user_error():
     assert "\n" not in str(err.value)
 
 
+def test_equal_disks_that_order_instead_of_jamming_stop_early_and_are_a_user_error():
+    """rigid.toml's box of equal disks at a porosity of 0.15 orders and unjams: FIRE stops once the
+    contacts carry no force (mean overlap below fire.UNJAMMED) instead of running to MAX_STEPS (400 000
+    steps and a packing at twice the porosity asked, before), and the generator says so in one line."""
+    xy0, r, box, _ = disorder._placement("random", 30e-3, 10.8e-3, D, 0.0, 0.15, np.random.default_rng(1))
+    _, steps, converged, _ = fire.relax(xy0, r, box, D)
+    assert not converged and steps < 20_000
+    with pytest.raises(UserError, match="does not jam .*mean overlap") as err:
+        disorder.generate("random", 30e-3, 10.8e-3, D, radius_spread=0.0, target_porosity=0.15, seed=1)
+    assert "radius_spread" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_cached_packing_without_a_force_network_is_refused(random_packing):
+    """A packing cached before the no-force test (its contacts at zero overlap) is refused on loading."""
+    keys = {"kind": "random", "width": 8e-3, "height": 8e-3, "radius_spread": 0.2, "target_porosity": 0.14,
+            "seed": 3}
+    scene_packing = make_scene(packing=keys, source={"position": [4e-3, 4e-3]},
+                               receivers=[{"position": [6e-3, 4e-3]}]).packing
+    path = disorder.cache_dir() / f"{disorder.cache_key({**keys, 'diameter': D})}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    disorder._save(path, disorder.DisorderedPacking(
+        xy=random_packing.xy, radius=random_packing.radius, contacts=random_packing.contacts,
+        overlap=np.zeros_like(random_packing.overlap), box=random_packing.box, info=random_packing.info))
+    with pytest.raises(UserError, match="does not jam"):
+        build_packing(scene_packing, D)
+    path.unlink()
+    assert build_packing(scene_packing, D).n == random_packing.n      # made again: jammed
+
+
 def test_packing_verb_draws_and_prints(tmp_path, capsys):
     scene_file = tmp_path / "p.toml"
     scene_file.write_text('[packing]\nkind = "random"\nwidth = 5e-3\nheight = 4e-3\nradius_spread = 0.2\n'
@@ -178,3 +211,18 @@ def test_fire_control_speeds_up_going_downhill_and_stops_going_uphill():
     dt, cv, cf = more[-1]                                   # uphill: stop, smaller step, alpha reset
     assert (cv, cf) == (0.0, 0.0) and dt == pytest.approx(steps[-1][0] * fire.FIRE["f_dec"])
     assert ctl[fire.ALPHA] == fire.FIRE["alpha0"] and ctl[fire.SINCE] == 0
+
+
+def test_a_packing_fire_did_not_relax_is_recorded_and_warned_of(tmp_path, monkeypatch):
+    """A run on packings whose relaxation stopped at its step limit says so (two realisations, merged
+    into one model): summary.json's packing records relaxed = false and the FIRE steps, and the
+    summary lines warn."""
+    monkeypatch.setattr(disorder, "relax", lambda *a, **k: fire.relax(*a, **{**k, "max_steps": 300}))
+    scene = make_scene(packing={"kind": "random", "width": 6e-3, "height": 6e-3, "radius_spread": 0.2,
+                                "target_porosity": 0.12, "seed": 5},
+                       source={"position": [3e-3, 3e-3]}, receivers=[{"position": [4e-3, 3e-3]}],
+                       run={"duration": 2e-6, "realisations": 2})
+    summary = run_scene(scene, tmp_path / "run", render=False, fit=False, progress=False)
+    assert summary["packing"]["relaxed"] is False and summary["packing"]["fire_steps"] == 300
+    assert "warning: the packing is not relaxed" in format_summary(summary, tmp_path / "run")
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["packing"]["relaxed"] is False

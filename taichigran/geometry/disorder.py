@@ -48,11 +48,13 @@ from scipy.spatial import cKDTree
 
 from taichigran.errors import UserError
 from taichigran.geometry.fire import MAX_STEPS, TOLERANCE, relax
+from taichigran.geometry.fire_kernels import UNJAMMED
 from taichigran.geometry.packing import CONTACT_TOLERANCE, Packing, hexagonal
 from taichigran.io.atomic import save_npz
 
 GENERATOR_VERSION = 4      # part of the cache key: bump when generation changes its output
 JAM_COORDINATION = 2.5     # below this mean z (non-rattlers) the packing has no force network
+NO_FORCE = 10 * UNJAMMED   # D: nor below this mean contact overlap (FIRE stops at UNJAMMED; jammed: > 1e-3)
 DEFAULT_RANDOM_POROSITY = 0.15
 
 
@@ -209,6 +211,9 @@ def build(scene_packing, diameter: float, *, arch: str = "cpu", progress: bool =
     path = folder / f"{cache_key(params)}.npz" if folder else None
     # the relaxed packing only is cached: vacancies are cheap
     base = cached(path, DisorderedPacking, lambda: generate(**params, arch=arch, progress=progress), "packing")
+    if base.info.get("cached") and base.info.get("grains_generated"):   # one cached before the check
+        check_jammed(p.kind, base.info["target_porosity"], base.info["grains_generated"], base.n,
+                     base.contacts, base.overlap, diameter)
     return with_vacancies(base, p.vacancy_fraction, p.seed)
 
 
@@ -296,11 +301,7 @@ def _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed
                                            label=f"{kind} packing ({len(r)} grains)")
     generated = len(r)
     xy, r, contacts, overlap, rattlers = _network(xy, r, box)
-    z_mean = 2 * len(contacts) / max(len(r), 1)
-    if len(r) < 0.5 * generated or z_mean < JAM_COORDINATION:
-        raise UserError(f"[packing] target_porosity = {target:g}: the {kind} packing does not jam (mean "
-                        f"coordination {z_mean:.2f}, {len(r)} of {generated} grains in the force network);"
-                        " frictionless disks jam below a porosity of about 0.16: lower it")
+    check_jammed(kind, target, generated, len(r), contacts, overlap, diameter)
     info = {
         "kind": kind, "seed": seed, "radius_spread": radius_spread, "target_porosity": float(target),
         "vacancy_fraction": 0.0, "grains_generated": generated,
@@ -315,6 +316,21 @@ def _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed
     x0, y0, x1, y1 = box
     return DisorderedPacking(xy=xy, radius=r, contacts=contacts, overlap=overlap,
                              box=(float(x0), float(y0), float(x1), float(y1)), info=info)
+
+
+def check_jammed(kind, target, generated: int, n: int, contacts, overlap, diameter: float):
+    """A relaxed packing's force network, or one line saying it has none: fewer than half the grains in
+    it, a mean coordination below JAM_COORDINATION, or contacts that carry no force (a mean overlap
+    below NO_FORCE D: FIRE stops there, `fire.UNJAMMED`; equal disks at a porosity of 0.15 order rather
+    than jam)."""
+    z_mean = 2 * len(contacts) / max(n, 1)
+    mean_overlap = float(np.mean(overlap)) / diameter if len(overlap) else 0.0
+    if n < 0.5 * generated or z_mean < JAM_COORDINATION or mean_overlap < NO_FORCE:
+        raise UserError(f"[packing] target_porosity = {target:g}: the {kind} packing does not jam (mean "
+                        f"coordination {z_mean:.2f}, mean overlap {mean_overlap:.1e} D, {n} of {generated} "
+                        "grains in the force network); frictionless disks jam below a porosity of about 0.16"
+                        " (equal ones, radius_spread = 0, may order instead): lower target_porosity or raise"
+                        " radius_spread")
 
 
 def _network(xy, r, box):

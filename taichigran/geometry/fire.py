@@ -15,7 +15,10 @@ P = F.v, |F| and |v| over all grains (semi-implicit Euler):
     P <  0:  v <- dt F / m;                                      dt shrinks, alpha is reset
     x <- x + dt v.
 
-It stops when the largest net force on a grain is below `tolerance` times the mean contact force.
+It stops when the largest net force on a grain is below `tolerance` times the mean contact force, or
+when the mean contact overlap falls below UNJAMMED (5e-7 D, the packing's contact tolerance): then
+the contacts carry no force and the packing does not jam (equal disks at a porosity of 0.15 order
+and unjam; `disorder` refuses such a packing in one line).
 
 On the device (the kernels in `geometry.fire_kernels`): the cell list and the Verlet lists (skin
 SKIN) are rebuilt only when a contact may be missing from them (twice the largest displacement since
@@ -46,7 +49,9 @@ from taichigran.geometry.fire_kernels import (
     DT_MAX,
     DT_MIN,
     FIRE,
+    NO_FORCE,
     R_MAX,
+    RELAXED,
     RESIDUAL,
     SINCE,
     SKIN,
@@ -243,7 +248,7 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
             if ctl[STOPPED]:
                 break
     ctl = s.ctl.to_numpy()
-    return int(ctl[STEPS]), bool(ctl[STOPPED]), float(ctl[RESIDUAL])
+    return int(ctl[STEPS]), int(ctl[STOPPED]) == RELAXED, float(ctl[RESIDUAL])
 
 
 def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: str = "cpu",
@@ -261,7 +266,9 @@ def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: st
                                      max_steps=max_steps, grow_steps=grow_steps, grow_from=grow_from,
                                      expected=int(STEPS_PER_ROOT * math.sqrt(len(radius))))
     _check_flags(s)
-    if report.said or not converged:
+    if int(s.ctl[STOPPED]) == NO_FORCE:        # the caller says what to change (`disorder`)
+        report.say(f"stopped after {k} FIRE steps: the contacts carry no force, {report.elapsed():.1f} s")
+    elif report.said or not converged:
         report.say(f"{'relaxed' if converged else 'NOT relaxed'} after {k} FIRE steps (residual force "
                    f"{residual:.1e}), {report.elapsed():.1f} s", force=True)
     return s.x.to_numpy() * D, k, converged, float(residual)

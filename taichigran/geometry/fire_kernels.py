@@ -20,6 +20,9 @@ ITEM = 4                   # blocks a work item of the CPU's launches of many st
 # FIRE parameters (Bitzek et al. 2006); time steps in units of sqrt(m_min / k)
 FIRE = {"dt0": 0.05, "dt_max": 0.5, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alpha0": 0.1,
         "f_alpha": 0.99}
+UNJAMMED = 5e-7            # D: a mean contact overlap below this (1e-6 of R, the packing's contact
+                           # tolerance) carries no force: the packing does not jam (`control`)
+RELAXED, NO_FORCE = 1, 2   # ctl[STOPPED]: relaxed, or stopped unjammed (0: running)
 # columns of the per-block partial sums `part` and of their totals `sums`
 POWER, F2, V2, FMAX, DISP2, CONTACTS, OVERLAP = range(7)
 SUMS = 7
@@ -183,7 +186,8 @@ def fire_update(s: ti.template(), power, f2, v2):
 
 @ti.func
 def control(s: ti.template(), tolerance, may_stop):
-    """Serial: the convergence test (stop: freeze the packing), else FIRE's update."""
+    """Serial: the convergence test (stop: freeze the packing), the test whether the contacts still
+    carry a force (stop: the packing does not jam), else FIRE's update."""
     if s.ctl[STOPPED] == 0:
         fmax, mean_f = s.sums[FMAX], 0.0
         if s.sums[CONTACTS] > 0:
@@ -194,7 +198,9 @@ def control(s: ti.template(), tolerance, may_stop):
         s.ctl[RESIDUAL] = residual
         s.ctl[STEPS] += 1
         if may_stop and residual < tolerance:
-            s.ctl[STOPPED] = 1
+            s.ctl[STOPPED] = RELAXED
+        elif may_stop and mean_f < UNJAMMED:
+            s.ctl[STOPPED] = NO_FORCE
         else:
             fire_update(s, s.sums[POWER], s.sums[F2], s.sums[V2])
 

@@ -13,7 +13,7 @@ def inspect_packing(scene, out: Path | None = None, *, cache: bool = True) -> tu
     """Statistics of `scene`'s packing as text, and its drawing at `out` (default
     runs/<scene name>/packing.png); no waves are run."""
     out = check_image(out if out is not None else Path("runs") / scene.name / "packing.png", "packing --out")
-    packing = build_packing(scene.packing, scene.material.diameter, progress=True, cache=cache)
+    packing = build_packing(scene.packing, scene.material.diameter, progress=True, cache=cache, where=scene.path)
     stats = statistics(packing, scene.material.normal_stiffness)
     packing_figure(packing, out, normal_stiffness=scene.material.normal_stiffness,
                    title=f"{scene.name}: {scene.packing.kind}, porosity {stats['porosity']:.3f}, "

@@ -181,7 +181,7 @@ def build_model(scene):
     models = []
     for r in range(scene.run.realisations):
         p = dataclasses.replace(scene.packing, seed=scene.packing.seed + r)
-        models.append(model_mod.build_model(scene, build_packing(p, scene.material.diameter)))
+        models.append(model_mod.build_model(scene, build_packing(p, scene.material.diameter, where=scene.path)))
     return model_mod.merge(models)
 
 

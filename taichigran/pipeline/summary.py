@@ -13,6 +13,7 @@ import taichi as ti
 from taichigran.analysis import arrivals
 from taichigran.analysis.ensemble import format_coherent
 from taichigran.geometry.disorder import statistics
+from taichigran.geometry.fire import TOLERANCE
 from taichigran.geometry.packing import Packing
 from taichigran.io.runfolder import json_safe
 from taichigran.physics import lattice as theory
@@ -180,7 +181,9 @@ def _packing_statistics(model, normal_stiffness) -> dict:
     first = Packing(xy=p.xy[:n0], radius=p.radius[:n0], contacts=p.contacts[keep],
                     overlap=p.overlap[keep], box=p.box)
     stats = statistics(first, normal_stiffness)
-    stats.pop("generation", None)
+    made = getattr(p, "info", None) or {}
+    if "converged" in made:                # a relaxed packing: whether FIRE reached its tolerance
+        stats["relaxed"], stats["fire_steps"] = bool(made["converged"]), int(made["steps"])
     return stats
 
 
@@ -211,6 +214,10 @@ def format_summary(s: dict, out: Path) -> str:
     if s["contacts_opened"]["contact_steps"]:
         lines.insert(-1, f"  contacts opened during the run: {s['contacts_opened']['contact_steps']} "
                          "contact-steps")
+    if s["packing"].get("relaxed") is False:
+        lines.insert(-1, f"  warning: the packing is not relaxed: FIRE stopped after {s['packing']['fire_steps']} "
+                         f"steps with a residual force {s['packing']['residual_force_relative']:.1e} of the mean "
+                         f"contact force (the tolerance: {TOLERANCE:g})")
     if not s["model_choices"]["linearised_geometry_ok"]:
         lines.insert(-1, f"  warning: displacements reached {s['max_displacement_over_diameter']:.1e} D;"
                          " the linearised contact geometry is no longer accurate")

@@ -27,6 +27,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from taichigran.geometry import layer as layer_mod
+from taichigran.geometry.disorder import DisorderedPacking
 from taichigran.geometry.packing import CONTACT_TOLERANCE, Packing
 from taichigran.geometry.pressed import PressedPacking, pressed
 from taichigran.physics import lattice as theory
@@ -166,6 +167,11 @@ def merge(models: list) -> Model:
     packing = Packing(xy=np.concatenate(xy), radius=cat("radius"),
                       contacts=np.concatenate([m.packing.contacts + o for m, o in zip(models, offsets)]),
                       overlap=np.concatenate([m.packing.overlap for m in models]), box=first.packing.box)
+    made = [getattr(m.packing, "info", None) or {} for m in models]
+    if all("converged" in i for i in made):    # relaxed packings: relaxed all, the most FIRE steps
+        packing = DisorderedPacking(**{f: getattr(packing, f) for f in ("xy", "radius", "contacts", "overlap", "box")},
+                                    info={**made[0], "converged": all(i["converged"] for i in made),
+                                          "steps": max(i["steps"] for i in made)})
     return Model(packing=packing, mass=cat("mass"), inertia=cat("inertia"), radius=cat("radius"),
                  neighbour=neighbour, normal=np.concatenate([pad(m.normal, 0.0) for m in models]),
                  overlap=np.concatenate([pad(m.overlap, 0.0) for m in models]),
