@@ -226,3 +226,13 @@ def test_a_packing_fire_did_not_relax_is_recorded_and_warned_of(tmp_path, monkey
     assert summary["packing"]["relaxed"] is False and summary["packing"]["fire_steps"] == 300
     assert "warning: the packing is not relaxed" in format_summary(summary, tmp_path / "run")
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["packing"]["relaxed"] is False
+
+
+def test_a_cached_jittered_lattice_without_jitter_is_read_back():
+    """The jittered packing without jitter is the lattice itself (contacts at zero overlap, no FIRE):
+    read back from the cache, it is not taken for a packing that failed to jam."""
+    scene = make_scene(packing={"kind": "jittered", "width": 6e-3, "height": 6e-3, "radius_spread": 0.0},
+                       source={"position": [3e-3, 3e-3]}, receivers=[{"position": [4e-3, 3e-3]}])
+    first = build_packing(scene.packing, D)
+    again = build_packing(scene.packing, D)
+    assert again.info.get("cached") and again.n == first.n and np.array_equal(again.xy, first.xy)

@@ -211,7 +211,7 @@ def build(scene_packing, diameter: float, *, arch: str = "cpu", progress: bool =
     path = folder / f"{cache_key(params)}.npz" if folder else None
     # the relaxed packing only is cached: vacancies are cheap
     base = cached(path, DisorderedPacking, lambda: generate(**params, arch=arch, progress=progress), "packing")
-    if base.info.get("cached") and base.info.get("grains_generated"):   # one cached before the check
+    if base.info.get("cached") and base.info.get("steps"):     # relaxed, and cached before the check
         check_jammed(p.kind, base.info["target_porosity"], base.info["grains_generated"], base.n,
                      base.contacts, base.overlap, diameter)
     return with_vacancies(base, p.vacancy_fraction, p.seed)
