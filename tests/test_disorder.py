@@ -108,11 +108,12 @@ def test_a_packing_too_loose_to_jam_is_a_user_error():
 
 
 def test_equal_disks_that_order_instead_of_jamming_stop_early_and_are_a_user_error():
-    """rigid.toml's box of equal disks at a porosity of 0.15 orders and unjams: FIRE stops once the
-    contacts carry no force (mean overlap below fire.UNJAMMED) instead of running to MAX_STEPS (400 000
+    """rigid.toml's box of equal disks at a porosity of 0.15 orders and unjams: FIRE, asked to as the
+    generator asks it for random packings, stops once the contacts carry no force (mean overlap below
+    fire_kernels.UNJAMMED) instead of running to MAX_STEPS (400 000
     steps and a packing at twice the porosity asked, before), and the generator says so in one line."""
     xy0, r, box, _ = disorder._placement("random", 30e-3, 10.8e-3, D, 0.0, 0.15, np.random.default_rng(1))
-    _, steps, converged, _ = fire.relax(xy0, r, box, D)
+    _, steps, converged, _ = fire.relax(xy0, r, box, D, no_force_below=fire_kernels.UNJAMMED)
     assert not converged and steps < 20_000
     with pytest.raises(UserError, match="does not jam .*mean overlap") as err:
         disorder.generate("random", 30e-3, 10.8e-3, D, radius_spread=0.0, target_porosity=0.15, seed=1)
@@ -236,3 +237,11 @@ def test_a_cached_jittered_lattice_without_jitter_is_read_back():
     first = build_packing(scene.packing, D)
     again = build_packing(scene.packing, D)
     assert again.info.get("cached") and again.n == first.n and np.array_equal(again.xy, first.xy)
+
+
+def test_a_jittered_lattice_with_a_tiny_spread_is_no_unjammed_packing():
+    """A jittered lattice's overlaps are of the order of its radius spread times D (here 1e-6): they
+    carry its rest forces, and neither FIRE's no-force stop nor the generator's test applies to it."""
+    p = disorder.generate("jittered", 5e-3, 5e-3, D, radius_spread=1e-6, seed=1)
+    assert p.info["converged"] and p.n >= 0.9 * p.info["grains_generated"]
+    assert 0 < np.mean(p.overlap) / D < disorder.NO_FORCE

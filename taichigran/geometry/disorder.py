@@ -54,7 +54,7 @@ from taichigran.io.atomic import save_npz
 
 GENERATOR_VERSION = 4      # part of the cache key: bump when generation changes its output
 JAM_COORDINATION = 2.5     # below this mean z (non-rattlers) the packing has no force network
-NO_FORCE = 10 * UNJAMMED   # D: nor below this mean contact overlap (FIRE stops at UNJAMMED; jammed: > 1e-3)
+NO_FORCE = 10 * UNJAMMED   # D: nor (random) below this mean contact overlap (FIRE stops at UNJAMMED)
 DEFAULT_RANDOM_POROSITY = 0.15
 
 
@@ -298,7 +298,8 @@ def _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed
     xy0, r, box, target = _placement(kind, width, height, diameter, radius_spread, target_porosity, rng)
     xy, steps, converged, residual = relax(xy0, r, box, diameter, arch=arch, progress=progress,
                                            tolerance=tolerance, max_steps=max_steps,
-                                           label=f"{kind} packing ({len(r)} grains)")
+                                           label=f"{kind} packing ({len(r)} grains)",
+                                           no_force_below=UNJAMMED if kind == "random" else 0.0)
     generated = len(r)
     xy, r, contacts, overlap, rattlers = _network(xy, r, box)
     check_jammed(kind, target, generated, len(r), contacts, overlap, diameter)
@@ -320,17 +321,21 @@ def _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed
 
 def check_jammed(kind, target, generated: int, n: int, contacts, overlap, diameter: float):
     """A relaxed packing's force network, or one line saying it has none: fewer than half the grains in
-    it, a mean coordination below JAM_COORDINATION, or contacts that carry no force (a mean overlap
-    below NO_FORCE D: FIRE stops there, `fire.UNJAMMED`; equal disks at a porosity of 0.15 order rather
-    than jam)."""
+    it, a mean coordination below JAM_COORDINATION, or (random packings) contacts that carry no force,
+    a mean overlap below NO_FORCE D (FIRE stops there, `fire.UNJAMMED`; equal disks at a porosity of
+    0.15 order rather than jam). A jittered lattice's overlaps are of the order of its radius spread
+    times D, as small as that may be: the overlap test is not for it."""
     z_mean = 2 * len(contacts) / max(n, 1)
     mean_overlap = float(np.mean(overlap)) / diameter if len(overlap) else 0.0
-    if n < 0.5 * generated or z_mean < JAM_COORDINATION or mean_overlap < NO_FORCE:
-        raise UserError(f"[packing] target_porosity = {target:g}: the {kind} packing does not jam (mean "
-                        f"coordination {z_mean:.2f}, mean overlap {mean_overlap:.1e} D, {n} of {generated} "
-                        "grains in the force network); frictionless disks jam below a porosity of about 0.16"
-                        " (equal ones, radius_spread = 0, may order instead): lower target_porosity or raise"
-                        " radius_spread")
+    why = [f"{n} of {generated} grains in the force network" if n < 0.5 * generated else "",
+           f"mean coordination {z_mean:.2f} < {JAM_COORDINATION:g}" if z_mean < JAM_COORDINATION else "",
+           f"mean overlap {mean_overlap:.1e} D < {NO_FORCE:g} D: the contacts carry no force"
+           if kind == "random" and mean_overlap < NO_FORCE else ""]
+    if any(why):
+        raise UserError(f"[packing] target_porosity = {target:g}: the {kind} packing does not jam ("
+                        + "; ".join(w for w in why if w) + "); frictionless disks jam below a porosity of "
+                        "about 0.16 (equal ones, radius_spread = 0, may order instead): lower target_porosity"
+                        " or raise radius_spread")
 
 
 def _network(xy, r, box):

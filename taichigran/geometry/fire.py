@@ -15,10 +15,11 @@ P = F.v, |F| and |v| over all grains (semi-implicit Euler):
     P <  0:  v <- dt F / m;                                      dt shrinks, alpha is reset
     x <- x + dt v.
 
-It stops when the largest net force on a grain is below `tolerance` times the mean contact force, or
-when the mean contact overlap falls below UNJAMMED (5e-7 D, the packing's contact tolerance): then
-the contacts carry no force and the packing does not jam (equal disks at a porosity of 0.15 order
-and unjam; `disorder` refuses such a packing in one line).
+It stops when the largest net force on a grain is below `tolerance` times the mean contact force, or,
+when asked (`Control`'s `no_force_below`: random packings, UNJAMMED = 5e-7 D, the contact tolerance),
+when the mean contact overlap falls below it: then the contacts carry no force and the packing does
+not jam (equal disks at a porosity of 0.15 order and unjam; `disorder` refuses such a packing in one
+line). Not for jittered lattices, whose overlaps are of the order of their radius spread times D.
 
 On the device (the kernels in `geometry.fire_kernels`): the cell list and the Verlet lists (skin
 SKIN) are rebuilt only when a contact may be missing from them (twice the largest displacement since
@@ -45,11 +46,13 @@ from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi, running
 from taichigran.geometry.fire_kernels import (
     ALPHA,
     BLOCK,
+    CTL,
     DT,
     DT_MAX,
     DT_MIN,
     FIRE,
     NO_FORCE,
+    NO_FORCE_BELOW,
     R_MAX,
     RELAXED,
     RESIDUAL,
@@ -114,7 +117,7 @@ class Fields:
     cell_n [ncx ncy] and members cell_i [ncx ncy, cap] (cell cx ncy + cy); flags [4] (cell overflow,
     list overflow, rebuild now, rebuilds so far); per-block partial sums part [nb, 7] and largest
     squared displacements since the last build partd [nb]; the totals sums [7] and the FIRE state
-    ctl [12]; the CPU's launches of many steps (`_steps`) hand over through sync [SYNC, 16] (a counter a
+    ctl [CTL]; the CPU's launches of many steps (`_steps`) hand over through sync [SYNC, 16] (a counter a
     cache line) and read step k's radius scale from scales [grow steps + 2] (`iterate` fills it)."""
     grid: Grid
     cpu: bool                                   # launches of many steps (`_steps`); a GPU: one a step
@@ -159,7 +162,7 @@ def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields
                cell_n=ti.field(ti.i32, shape=ncell), cell_i=ti.field(ti.i32, shape=(ncell, g.cap)),
                flags=ti.field(ti.i32, shape=4), part=ti.field(ti.f64, shape=(nb, SUMS)),
                partd=ti.field(ti.f64, shape=nb), sums=ti.field(ti.f64, shape=SUMS),
-               ctl=ti.field(ti.f64, shape=12), sync=ti.field(ti.i32, shape=(SYNC, 16)))
+               ctl=ti.field(ti.f64, shape=CTL), sync=ti.field(ti.i32, shape=(SYNC, 16)))
     s.x.from_numpy(np.ascontiguousarray(xy, dtype=np.float64))
     s.r0.from_numpy(np.ascontiguousarray(r, dtype=np.float64))
     s.inv_m.from_numpy(np.ascontiguousarray(1 / mass, dtype=np.float64))
@@ -193,9 +196,11 @@ def forces(s: Fields, scale: float) -> np.ndarray:
 
 class Control:
     """The starting state of FIRE's time step and mixing (Bitzek et al. 2006; `FIRE`, time steps in
-    sqrt(m_min / k)); the device's controller (`fire_update`) carries it on."""
+    sqrt(m_min / k)); the device's controller (`fire_update`) carries it on. `no_force_below` (D): stop
+    once the mean contact overlap falls below it (the packing does not jam; 0: never)."""
 
-    def __init__(self, m_min: float):
+    def __init__(self, m_min: float, no_force_below: float = 0.0):
+        self.no_force_below = no_force_below
         c = FIRE
         self.dt = c["dt0"] * math.sqrt(m_min)
         self.dt_max = c["dt_max"] * math.sqrt(m_min)
@@ -207,7 +212,8 @@ class Control:
         """Start the device's controller in `s` from this state, running and with no steps counted
         (a `Fields` relaxed before relaxes again)."""
         for key, value in ((DT, self.dt), (ALPHA, self.alpha), (SINCE, self.since_negative),
-                           (DT_MAX, self.dt_max), (DT_MIN, self.dt_min), (STOPPED, 0), (STEPS, 0)):
+                           (DT_MAX, self.dt_max), (DT_MIN, self.dt_min), (STOPPED, 0), (STEPS, 0),
+                           (NO_FORCE_BELOW, self.no_force_below)):
             s.ctl[key] = value
 
 
@@ -253,16 +259,18 @@ def iterate(s: Fields, control: Control, report, *, tolerance: float, max_steps:
 
 def relax(xy0: np.ndarray, radius: np.ndarray, box, diameter: float, *, arch: str = "cpu",
           progress: bool = False, tolerance: float = TOLERANCE, max_steps: int = MAX_STEPS,
-          grow_steps: int = GROW_STEPS, grow_from: float = GROW_FROM, label: str = "packing"):
+          grow_steps: int = GROW_STEPS, grow_from: float = GROW_FROM, label: str = "packing",
+          no_force_below: float = 0.0):
     """Radius expansion then FIRE relaxation of disks `radius` [N] (m) from `xy0` [N, 2] (m) inside the
-    walls `box`; returns (xy [N, 2] in m, steps, converged, residual max |F| / mean contact force)."""
+    walls `box`, stopped early if the mean contact overlap falls below `no_force_below` (D; `Control`);
+    returns (xy [N, 2] in m, steps, converged, residual max |F| / mean contact force)."""
     init_taichi(arch, "f64", threads=1 if arch == "cpu" and len(radius) < SERIAL_BELOW else None)
     D = diameter
     xy, r = xy0 / D, radius / D
     mass = (r / 0.5) ** 2                      # m_i = (R_i / R)^2
     s = allocate(xy, r, mass, grid(xy, r, tuple(b / D for b in box)))
     report = Progress(label, progress, unit="FIRE step")
-    k, converged, residual = iterate(s, Control(float(mass.min())), report, tolerance=tolerance,
+    k, converged, residual = iterate(s, Control(float(mass.min()), no_force_below), report, tolerance=tolerance,
                                      max_steps=max_steps, grow_steps=grow_steps, grow_from=grow_from,
                                      expected=int(STEPS_PER_ROOT * math.sqrt(len(radius))))
     _check_flags(s)

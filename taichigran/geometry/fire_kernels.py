@@ -20,14 +20,15 @@ ITEM = 4                   # blocks a work item of the CPU's launches of many st
 # FIRE parameters (Bitzek et al. 2006); time steps in units of sqrt(m_min / k)
 FIRE = {"dt0": 0.05, "dt_max": 0.5, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alpha0": 0.1,
         "f_alpha": 0.99}
-UNJAMMED = 5e-7            # D: a mean contact overlap below this (1e-6 of R, the packing's contact
-                           # tolerance) carries no force: the packing does not jam (`control`)
+UNJAMMED = 5e-7            # D: a random packing whose mean contact overlap falls below this (1e-6 of R,
+                           # the contact tolerance) carries no force: it does not jam (`control`)
 RELAXED, NO_FORCE = 1, 2   # ctl[STOPPED]: relaxed, or stopped unjammed (0: running)
 # columns of the per-block partial sums `part` and of their totals `sums`
 POWER, F2, V2, FMAX, DISP2, CONTACTS, OVERLAP = range(7)
 SUMS = 7
 # entries of the device-side FIRE state `ctl`
-DT, ALPHA, SINCE, CV, CF, DT_MAX, DT_MIN, STOPPED, STEPS, RESIDUAL, SCALE_BUILT, R_MAX = range(12)
+DT, ALPHA, SINCE, CV, CF, DT_MAX, DT_MIN, STOPPED, STEPS, RESIDUAL, SCALE_BUILT, R_MAX, NO_FORCE_BELOW = range(13)
+CTL = 13
 # rows of `sync`, the CPU's launches of many steps (`_steps`), each counter on a cache line of its own:
 # items taken, force items done, steps controlled, move items done, steps checked, stop, steps taken
 CLAIMED, FORCED, CONTROLLED, MOVED, CHECKED, STOP, TAKEN = range(7)
@@ -187,7 +188,8 @@ def fire_update(s: ti.template(), power, f2, v2):
 @ti.func
 def control(s: ti.template(), tolerance, may_stop):
     """Serial: the convergence test (stop: freeze the packing), the test whether the contacts still
-    carry a force (stop: the packing does not jam), else FIRE's update."""
+    carry a force, a mean overlap of at least ctl[NO_FORCE_BELOW] (stop: the packing does not jam; 0: no
+    such test), else FIRE's update."""
     if s.ctl[STOPPED] == 0:
         fmax, mean_f = s.sums[FMAX], 0.0
         if s.sums[CONTACTS] > 0:
@@ -199,7 +201,7 @@ def control(s: ti.template(), tolerance, may_stop):
         s.ctl[STEPS] += 1
         if may_stop and residual < tolerance:
             s.ctl[STOPPED] = RELAXED
-        elif may_stop and mean_f < UNJAMMED:
+        elif may_stop and mean_f < s.ctl[NO_FORCE_BELOW]:
             s.ctl[STOPPED] = NO_FORCE
         else:
             fire_update(s, s.sums[POWER], s.sums[F2], s.sums[V2])

@@ -215,9 +215,10 @@ def format_summary(s: dict, out: Path) -> str:
         lines.insert(-1, f"  contacts opened during the run: {s['contacts_opened']['contact_steps']} "
                          "contact-steps")
     if s["packing"].get("relaxed") is False:
-        lines.insert(-1, f"  warning: the packing is not relaxed: FIRE stopped after {s['packing']['fire_steps']} "
-                         f"steps with a residual force {s['packing']['residual_force_relative']:.1e} of the mean "
-                         f"contact force (the tolerance: {TOLERANCE:g})")
+        lines.insert(-1, f"  warning: the packing is not relaxed: FIRE stopped at its limit of "
+                         f"{s['packing']['fire_steps']} steps; the largest net force on a grain is "
+                         f"{s['packing']['residual_force_relative']:.1e} of the mean contact force "
+                         f"(the tolerance: {TOLERANCE:g})")
     if not s["model_choices"]["linearised_geometry_ok"]:
         lines.insert(-1, f"  warning: displacements reached {s['max_displacement_over_diameter']:.1e} D;"
                          " the linearised contact geometry is no longer accurate")

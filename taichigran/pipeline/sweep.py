@@ -101,7 +101,7 @@ def packing_task(task: dict) -> dict:
     mat, stats = scene.material, []
     for r in range(scene.run.realisations):
         p = replace(scene.packing, seed=scene.packing.seed + r)
-        packing, k_n = build_packing(p, mat.diameter), mat.normal_stiffness
+        packing, k_n = build_packing(p, mat.diameter, where=scene.path), mat.normal_stiffness
         if mat.contact_law == "hertz" and p.kind != "hexagonal":
             packing, k_n = pressed(packing, mat, p.pressure), None    # each contact its own stiffness
         stats.append(disorder.statistics(packing, k_n))
