@@ -245,3 +245,13 @@ def test_a_jittered_lattice_with_a_tiny_spread_is_no_unjammed_packing():
     p = disorder.generate("jittered", 5e-3, 5e-3, D, radius_spread=1e-6, seed=1)
     assert p.info["converged"] and p.n >= 0.9 * p.info["grains_generated"]
     assert 0 < np.mean(p.overlap) / D < disorder.NO_FORCE
+
+
+def test_a_quiet_run_says_nothing_of_its_packing(tmp_path, capsys):
+    """`scene --quiet` (progress off): no progress lines from the packing's relaxation either."""
+    scene = make_scene(packing={"kind": "random", "width": 30e-3, "height": 10.8e-3, "radius_spread": 0.2},
+                       source={"position": [15e-3, 5e-3]}, receivers=[{"position": [17e-3, 5e-3]}],
+                       run={"duration": 1e-6})
+    run_scene(scene, tmp_path / "run", render=False, fit=False, progress=False)
+    captured = capsys.readouterr()
+    assert "FIRE" not in captured.out + captured.err

@@ -144,7 +144,7 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None, show:
     """Build and run `scene`; `show`: a live window where a display exists. The frames are kept in
     memory (result.frames), or with `frames_to` written there as frames.npz as the run goes.
     `checkpoints` (pipeline.checkpoints.Checkpoints): taken as it goes, or gone on from."""
-    packing, model, dt, dt_crit, steps, t_model = prepare(scene)
+    packing, model, dt, dt_crit, steps, t_model = prepare(scene, progress=progress)
     arch, threads = _arch_and_threads(scene, model, threads)
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
@@ -164,10 +164,11 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None, show:
     return Simulation(scene, packing, model, result, summary)
 
 
-def prepare(scene):
-    """Packing, model, time step and step count, checked: (packing, model, dt, dt_crit, steps, seconds)."""
+def prepare(scene, *, progress: bool = False):
+    """Packing, model, time step and step count, checked: (packing, model, dt, dt_crit, steps, seconds);
+    `progress`: the packing's relaxation says how it goes."""
     t0 = time.perf_counter()
-    model = build_model(scene)
+    model = build_model(scene, progress=progress)
     omega = spectrum.omega_max(model, resolve_arch(scene.run.arch))   # rad/s, the model's highest
     dt, dt_crit, steps = time_step(scene, omega)
     check_source(scene, omega, dt, dt_crit)
@@ -175,13 +176,14 @@ def prepare(scene):
     return model.packing, model, dt, dt_crit, steps, time.perf_counter() - t0
 
 
-def build_model(scene):
+def build_model(scene, *, progress: bool = False):
     """The packing of each realisation (seed, seed + 1, ...) and its contact network, merged side by
     side into one model."""
     models = []
     for r in range(scene.run.realisations):
         p = dataclasses.replace(scene.packing, seed=scene.packing.seed + r)
-        models.append(model_mod.build_model(scene, build_packing(p, scene.material.diameter, where=scene.path)))
+        packing = build_packing(p, scene.material.diameter, progress=progress, where=scene.path)
+        models.append(model_mod.build_model(scene, packing))
     return model_mod.merge(models)
 
 
