@@ -225,7 +225,9 @@ def test_a_packing_fire_did_not_relax_is_recorded_and_warned_of(tmp_path, monkey
                        run={"duration": 2e-6, "realisations": 2})
     summary = run_scene(scene, tmp_path / "run", render=False, fit=False, progress=False)
     assert summary["packing"]["relaxed"] is False and summary["packing"]["fire_steps"] == 300
-    assert "warning: the packing is not relaxed" in format_summary(summary, tmp_path / "run")
+    text = format_summary(summary, tmp_path / "run")
+    assert "warning: the packing is not relaxed" in text
+    assert "those of the triangular lattice of these grains, not of this random packing" in text
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["packing"]["relaxed"] is False
 
 

@@ -91,6 +91,7 @@ def lattice_theory(scene, m0: float, dt: float) -> dict:
         "vp_group_source_frequency_with_dt": gp_dt["group"],
         "vp_phase_source_frequency": gp["phase"], "vs_phase_source_frequency": gs["phase"],
         "direction_deg": math.degrees(theta),
+        "of": "the triangular lattice of the scene's grains (Eq. 10, lattice dispersion), whatever its packing",
         "f_max_lattice": theory.omega_max(mat.normal_stiffness, m0, mat.shear_stiffness) / (2 * math.pi),
     })
 
@@ -188,6 +189,14 @@ def _packing_statistics(model, normal_stiffness) -> dict:
 
 
 
+def _lattice_theory_note(kind: str) -> list:
+    """What the theory lines are of, where the packing is not the lattice they describe."""
+    if kind == "hexagonal":
+        return []
+    return [f"  (Eq. 10 and the group velocities are those of the triangular lattice of these grains, not of "
+            f"this {kind} packing)"]
+
+
 def format_summary(s: dict, out: Path) -> str:
     th, me, e, w = s["theory"], s["measured"], s["energy"], s["wall_time"]
 
@@ -204,6 +213,7 @@ def format_summary(s: dict, out: Path) -> str:
         f"measured {speed(me.get('vp'))}",
         f"  vS: Eq. 10 {speed(th['vs_eq10'])}, lattice group {speed(th['vs_group_source_frequency'])}, "
         f"measured {speed(me.get('vs'))}",
+        *_lattice_theory_note(s["scene"]["packing"]["kind"]),
         *format_coherent(s.get("coherent")),
         f"  energy: source work {e['source_work']:.4g} J = kinetic {e['kinetic']:.4g} + potential "
         f"{e['potential']:.4g} + absorbed {e['absorbed']:.4g} (balance error "
