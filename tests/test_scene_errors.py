@@ -34,7 +34,7 @@ def run_cli(tmp_path, text, capsys, name="scene.toml"):
 
 @pytest.mark.parametrize("text, needle", [
     (GOOD.replace("width = 10e-3", "width = 10e-3\nwdth = 3"), "[packing] wdth: unknown key"),
-    (GOOD.replace("width = 10e-3", 'width = "wide"'), "[packing] width: must be a number"),
+    (GOOD.replace("width = 10e-3", 'width = "wide"'), "[packing] width: must be a finite number"),
     (GOOD.replace("width = 10e-3", "width = -10e-3"), "[packing] width: must be > 0"),
     (GOOD.replace("position = [8e-3, 3e-3]", "position = [18e-3, 3e-3]"), "position: (0.018, 0.003) m lies outside"),
     (GOOD.replace("position = [5e-3, 3e-3]", "position = [5e-3, -3e-3]"), "[source] position"),
@@ -83,8 +83,9 @@ def test_help_documents_every_verb():
 # -- messages that mislead or accept nonsense (issue 11, item 12) ----------------------------------------
 
 @pytest.mark.parametrize("text, needle", [
-    (GOOD.replace("duration = 5e-6", "duration = true"), "[run] duration: must be a number, got true"),
-    (GOOD.replace("width = 10e-3", "width = [1, false]"), "[packing] width: must be a number, got [1, false]"),
+    (GOOD.replace("duration = 5e-6", "duration = true"), "[run] duration: must be a finite number, got true"),
+    (GOOD.replace("width = 10e-3", "width = [1, false]"), "[packing] width: must be a finite number, got [1, false]"),
+    (GOOD.replace("duration = 5e-6", "duration = inf"), "[run] duration: must be a finite number, got inf"),
     (GOOD.replace('[run]', '[run]\nprecision = "f16"'), 'must be one of f32, f64; got "f16"'),
     (GOOD.replace("[source]", "[source]\namplitude = 0"), "[source] amplitude: must not be 0"),
 ])

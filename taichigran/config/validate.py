@@ -95,7 +95,7 @@ class Table:
             return default
         value = self.raw[key]
         if not _is_number(value):
-            self.fail(key, f"must be a number, got {toml_value(value)}")
+            self.fail(key, f"must be a finite number, got {toml_value(value)}")
         if positive and value <= 0:
             self.fail(key, f"must be > 0, got {toml_value(value)}")
         if nonnegative and value < 0:
