@@ -322,7 +322,7 @@ def _relaxed(kind, width, height, diameter, radius_spread, target_porosity, seed
 def check_jammed(kind, target, generated: int, n: int, contacts, overlap, diameter: float):
     """A relaxed packing's force network, or one line saying it has none: fewer than half the grains in
     it, a mean coordination below JAM_COORDINATION, or (random packings) contacts that carry no force,
-    a mean overlap below NO_FORCE D (FIRE stops there, `fire.UNJAMMED`; equal disks at a porosity of
+    a mean overlap below NO_FORCE D (FIRE stops below `fire_kernels.UNJAMMED`; equal disks at a porosity of
     0.15 order rather than jam). A jittered lattice's overlaps are of the order of its radius spread
     times D, as small as that may be: the overlap test is not for it."""
     z_mean = 2 * len(contacts) / max(n, 1)

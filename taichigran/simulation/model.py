@@ -164,14 +164,15 @@ def merge(models: list) -> Model:
                                 for m, o in zip(models, offsets)]).astype(np.int32)
     cat = lambda name: np.concatenate([getattr(m, name) for m in models])
     first = models[0]
-    packing = Packing(xy=np.concatenate(xy), radius=cat("radius"),
-                      contacts=np.concatenate([m.packing.contacts + o for m, o in zip(models, offsets)]),
-                      overlap=np.concatenate([m.packing.overlap for m in models]), box=first.packing.box)
+    arrays = {"xy": np.concatenate(xy), "radius": cat("radius"),
+              "contacts": np.concatenate([m.packing.contacts + o for m, o in zip(models, offsets)]),
+              "overlap": np.concatenate([m.packing.overlap for m in models]), "box": first.packing.box}
     made = [getattr(m.packing, "info", None) or {} for m in models]
     if all("converged" in i for i in made):    # relaxed packings: relaxed all, the most FIRE steps
-        packing = DisorderedPacking(**{f: getattr(packing, f) for f in ("xy", "radius", "contacts", "overlap", "box")},
-                                    info={**made[0], "converged": all(i["converged"] for i in made),
-                                          "steps": max(i["steps"] for i in made)})
+        packing = DisorderedPacking(**arrays, info={**made[0], "converged": all(i["converged"] for i in made),
+                                                    "steps": max(i["steps"] for i in made)})
+    else:
+        packing = Packing(**arrays)
     return Model(packing=packing, mass=cat("mass"), inertia=cat("inertia"), radius=cat("radius"),
                  neighbour=neighbour, normal=np.concatenate([pad(m.normal, 0.0) for m in models]),
                  overlap=np.concatenate([pad(m.overlap, 0.0) for m in models]),
@@ -298,10 +299,11 @@ def contact_table(packing: Packing, initial_overlap: float = 0.0):
     neighbour = np.full(n * slots, -1, np.int32)
     normal = np.zeros((n * slots, 2))
     overlap = np.zeros(n * slots)
+    rest = packing.overlap + initial_overlap
     for way, (other, unit) in enumerate(((j, d), (i, -d))):
         neighbour[at[way]] = other
         normal[at[way]] = unit
-        overlap[at[way]] = packing.overlap + initial_overlap
+        overlap[at[way]] = rest
     return neighbour.reshape(n, slots), normal.reshape(n, slots, 2), overlap.reshape(n, slots), lattice
 
 
