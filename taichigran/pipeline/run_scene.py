@@ -256,8 +256,9 @@ def propagate(solver, scene, model, dt: float, steps: int, *, progress: bool, sh
             if frames_to is not None and frame_every else None)
     report = Progress(scene.name, progress)
     try:
+        control = checkpoints.run_args(solver, sink, report) if checkpoints else {"progress": report}
         result = solver.run(energy_every=energy_every, frame_every=frame_every, on_frame=on_frame, frame_sink=sink,
-                            **(checkpoints.run_args(solver, sink, report) if checkpoints else {"progress": report}))
+                            from_rest=True, **control)
         if sink is not None:
             sink.close(**frame_statics(model))
         return result

@@ -1,12 +1,13 @@
 """The Model's arrays as Taichi fields in the run's precision, laid out for the kernels of
-`taichigran.simulation.kernels` (`ModelFields`), and the offset patterns that stand for a lattice's
-neighbour table (`offset_patterns`). SI units."""
+`taichigran.simulation.kernels` (`ModelFields`), the offset patterns that stand for a lattice's
+neighbour table (`offset_patterns`), and the wake table of the grains a run from rest must step
+(`wake_table`). SI units."""
 # no `from __future__ import annotations` here: Taichi reads annotations as objects
 
 import numpy as np
 import taichi as ti
 
-from taichigran.simulation.kernels import Scheme, ricker_table
+from taichigran.simulation.kernels import WAKE, Scheme, ricker_table
 
 
 class ModelFields:
@@ -20,7 +21,8 @@ class ModelFields:
     wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
     receiver_grain [R + 1] (the grain of each trace row, one pad entry), wavelet [steps] (the source's r_n,
-    `upload_wavelet`). Receivers sharing a grain share its trace:
+    `upload_wavelet`), wake [ceil(N / WAKE)] i32 (the first step each block of WAKE grains is stepped at,
+    `set_wake`). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 
     def __init__(self, model, scheme: Scheme, patterns=None):
@@ -59,6 +61,15 @@ class ModelFields:
             self.source_flag = _upload(flag, ti.i32)
         self.receiver_grain = _upload(np.append(self.receiver_grains, 0).astype(np.int32), ti.i32)
         self.wavelet = None
+        self.wake = ti.field(ti.i32, shape=-(-n // WAKE))
+
+    def set_wake(self, table: "np.ndarray | None"):
+        """wake: `wake_table`'s blocks, or None: every block stepped from step 0 on (a run that does
+        not start from rest)."""
+        if table is None:
+            self.wake.fill(0)
+        else:
+            self.wake.from_numpy(table)
 
     def upload_wavelet(self, scheme: Scheme, steps: int, table: "np.ndarray | None" = None):
         """wavelet [steps]: the source's r_n at each step (dimensionless; the force is r_n times
@@ -84,6 +95,33 @@ def offset_patterns(model, most: int = 255):
     if len(first) > most or not np.array_equal(offsets[first][pattern.ravel()], offsets):
         return None
     return pattern.ravel().astype(np.uint8), offsets[first].astype(np.int32)
+
+
+def wake_table(model, steps: int) -> np.ndarray:
+    """[ceil(N / WAKE)] i32: for each block of WAKE consecutive grains, the first step of a run from rest
+    that can move one of them (at most `steps`: none before the run's end). A step carries motion one
+    contact further (each grain's force reads only its neighbours), so a grain h contacts from the
+    nearest source grain is exactly at rest, u = v = 0 to the last bit, before step h: stepping it
+    would add exact zeros, so the kernels skip it (`kernels.awake`) and the run is the same bits. This
+    holds where rest is force-free, F(0) = 0 on every grain: springs linear in u, and the contact law
+    about its non-negative rest overlaps. The nonlinear Hertz law's prestressed contacts balance only
+    to the packing's relaxation: there every block is stepped from step 0 (all zeros)."""
+    blocks = -(-model.n // WAKE)
+    at_rest_force_free = not model.nonlinear and np.all(model.overlap >= 0) and np.all(model.wall_overlap >= 0)
+    if not at_rest_force_free:
+        return np.zeros(blocks, np.int32)
+    hop = np.full(blocks * WAKE, steps, np.int32)        # contacts from a source, `steps`: beyond reach
+    frontier = np.unique(model.source_ids)
+    hop[frontier] = 0
+    for h in range(1, steps):                            # breadth first, one ring of contacts a step
+        reached = model.neighbour[frontier].ravel()
+        reached = reached[reached >= 0]
+        reached = np.unique(reached[hop[reached] == steps])
+        if not len(reached):
+            break
+        hop[reached] = h
+        frontier = reached
+    return hop.reshape(blocks, WAKE).min(axis=1)
 
 
 def _upload_vectors(array: np.ndarray, dtype):

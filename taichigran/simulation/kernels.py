@@ -24,7 +24,9 @@ grain instead of a second force pass.
 Passes: `fused_steps` (a GPU's: `count` steps per launch, each a parallel loop over the grains; the
 CPU's launches step the same grains in strips, `taichigran.simulation.strips`), `energy` (the staggered K and P after
 the last step), `forces` (the contact forces alone, for tests), `ricker_table` (the source table of
-the Ricker, once before the run).
+the Ricker, once before the run). A run from rest steps only the grains that motion can have reached
+(`awake`: the wake table, `fields.wake_table`); those it skips are exactly at rest, so the run is the
+same bits.
 `taichigran.simulation.reference` is the same scheme in NumPy; the tests hold them equal to round-off.
 The argument objects are plain classes: `ti.data_oriented` would hook every attribute look-up, which
 Taichi makes several of per argument at each launch (tens of microseconds a launch).
@@ -43,6 +45,7 @@ LATTICE_NORMALS = tuple((math.cos(s * math.pi / 3), math.sin(s * math.pi / 3)) f
 WALL_NORMALS = ((-1.0, 0.0), (0.0, -1.0), (1.0, 0.0), (0.0, 1.0))   # grain to edge: left ... top
 KIN, POT, U2, WORK, ABSORBED, OPEN = range(6)     # a grain's tallies of a step (`step_grain`)
 TALLY = 6
+WAKE = 32                                          # grains a block of the wake table (`awake`)
 
 
 @dataclass(frozen=True, eq=False)
@@ -271,6 +274,13 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
 
 
 @ti.func
+def awake(model: ti.template(), i: ti.i32, n: ti.i32):
+    """Whether step n steps grain i: its block of the wake table wakes at or before n (before, its
+    grains are exactly at rest: `fields.wake_table`)."""
+    return model.wake[i // WAKE] <= n
+
+
+@ti.func
 def add_tallies(record: ti.template(), g, sample: ti.template()):
     """A grain's tallies g (`step_grain`) into the record's running sums, from a parallel loop (Taichi
     keeps a sum of a 0-D field per thread); with `sample`, its energy into the sample's sums and
@@ -384,12 +394,14 @@ def fused_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
                 for i in range(grains):
                     add_energy(record, hertz_energy(sc, model, state, record, (n0 + k) % 2, i))
             for i in range(grains):
-                add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, ti.static(not sc.nonlinear)),
-                            ti.static(not sc.nonlinear))
+                if awake(model, i, n0 + k):
+                    add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, ti.static(not sc.nonlinear)),
+                                ti.static(not sc.nonlinear))
             end_sample(record, s + k // period)
         else:
             for i in range(grains):
-                add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, False), False)
+                if awake(model, i, n0 + k):
+                    add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, False), False)
         if ti.static(sc.gpu):
             record_traces(sc, model, state, record, n0 + k, sc.receivers * ti.min(grains, 1))
         else:

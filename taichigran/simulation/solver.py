@@ -22,7 +22,7 @@ import taichi as ti
 from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
-from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns
+from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns, wake_table
 from taichigran.simulation.kernels import Scheme
 from taichigran.simulation.state import Record, Snapshot, State
 from taichigran.simulation.strips import Strips, strip_steps
@@ -116,7 +116,7 @@ class Solver:
     # --- the time loop
 
     def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None,
-            frame_sink=None, start: "Snapshot | None" = None, on_stop=None) -> Result:
+            frame_sink=None, start: "Snapshot | None" = None, on_stop=None, from_rest: bool = False) -> Result:
         """Advance `stepped` steps. Energy samples every `energy_every` steps and after the last, taken
         by the step that follows each (kernels.grain_energy), checked for a blow-up at most CHECKS
         times a run and CHECK_GRAIN_STEPS apart (a small model runs in one launch). Wavefield frames
@@ -126,7 +126,12 @@ class Solver:
         else they are kept in memory. `start` (a `snapshot` taken at a stop of a run of the same
         model and stops; frames then only to a `frame_sink` holding those before it): go on from its
         step, the same steps in the same launches as a run from rest. `on_stop(n)` after each stop
-        (e.g. a checkpoint: `snapshot(n)`)."""
+        (e.g. a checkpoint: `snapshot(n)`). `from_rest`: the state is at rest as built (a scene's run,
+        or `start` a snapshot of one): each step steps only the blocks of grains that motion can have
+        reached by then (`fields.wake_table`), the same bits as stepping them all; else all of them."""
+        t_wake = time.perf_counter()
+        self.fields.set_wake(wake_table(self.model, self.stepped) if from_rest else None)
+        self.setup_time += time.perf_counter() - t_wake
         every = self.sample_period(energy_every)
         n_samples = -(-self.stepped // every) + 1           # steps 0, every, ... below stepped; the end
         check_every = max(every, -(-self.stepped // CHECKS), CHECK_GRAIN_STEPS // self.model.n)
