@@ -111,16 +111,19 @@ def wake_table(model, steps: int) -> np.ndarray:
     if not at_rest_force_free:
         return np.zeros(blocks, np.int32)
     hop = np.full(blocks * WAKE, steps, np.int32)        # contacts from a source, `steps`: beyond reach
+    last = np.zeros(model.n, np.int32)                   # scratch: which entry of a ring wrote a grain last
     frontier = np.unique(model.source_ids)
     hop[frontier] = 0
     for h in range(1, steps):                            # breadth first, one ring of contacts a step
         reached = model.neighbour[frontier].ravel()
         reached = reached[reached >= 0]
-        reached = np.unique(reached[hop[reached] == steps])
+        reached = reached[hop[reached] == steps]
         if not len(reached):
             break
         hop[reached] = h
-        frontier = reached
+        ring = np.arange(len(reached), dtype=np.int32)
+        last[reached] = ring
+        frontier = reached[last[reached] == ring]       # each grain once, without a sort
     return hop.reshape(blocks, WAKE).min(axis=1)
 
 
