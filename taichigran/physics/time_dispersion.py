@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 SILENT = 1e-13                         # of its peak: the source's spectrum above its band is nothing
 
@@ -77,10 +78,10 @@ def dtft(x: np.ndarray, dt: float, omega: np.ndarray, t0: float = 0.0, spread: i
     theta = np.mod(np.asarray(omega, float) * dt, 2 * np.pi)
     near = np.floor(theta * size / (2 * np.pi)).astype(np.int64)[:, None] + np.arange(1 - spread, spread + 1)
     weight = np.exp(-(theta[:, None] - 2 * np.pi * near / size) ** 2 / (4 * tau))
-    near = np.mod(near, size)
-    out = np.zeros(x.shape[:-1] + (len(theta),), complex)
-    for k in range(2 * spread):
-        out += grid[..., near[:, k]] * weight[:, k]
+    k = len(theta)                                   # the smoothing as one sparse product [K, size]
+    smooth = sp.csr_matrix((weight.ravel(), np.mod(near, size).ravel(), np.arange(0, 2 * spread * k + 1, 2 * spread)),
+                           shape=(k, size))
+    out = (smooth @ grid.reshape(-1, size).T).T.reshape(x.shape[:-1] + (k,))
     scale = dt * math.pi / (size * math.sqrt(math.pi * tau))
     return scale * out * np.exp(-1j * (theta * half + np.asarray(omega, float) * t0))
 
