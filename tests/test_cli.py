@@ -96,15 +96,18 @@ def test_ctrl_c_while_starting_is_one_line(tmp_path):
     assert not (tmp_path / "rte.png").exists()
 
 
-def test_ctrl_c_soon_after_the_start_is_one_line(tmp_path):
-    """A real SIGINT half a second in: still importing on most machines, else running; either way.
-    A scene run (several seconds, pictures included) so that a loaded machine waking this test late
+@pytest.mark.parametrize("delay", [0.3, 0.45, 0.5, 0.55, 0.7])
+def test_ctrl_c_soon_after_the_start_is_one_line(tmp_path, delay):
+    """A real SIGINT a fraction of a second in: still importing on most machines, else running; either
+    way. A scene run (several seconds, pictures included) so that a loaded machine waking this test late
     still interrupts it: one line for the interrupt (after the header, if it came), no traceback, and
-    the run folder whole (its summary written) or absent."""
+    the run folder whole (its summary written) or absent. Several delays: on this machine the one at
+    0.5-0.55 s landed in Taichi's kernel decorator, whose bare `except` swallowed it, and the run went on
+    to the end (exit 0)."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "taichigran", "scene", "rigid.toml", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)
+    time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=60)[1]
     assert proc.returncode == 130 and "Traceback" not in err, err

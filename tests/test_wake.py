@@ -74,12 +74,13 @@ def run(model, scene, *, from_rest, fused, poke=None, steps=60):
     (grain, displacement) set in the state before the run."""
     dt_crit = 2 / model.omega_max()
     solver = Solver(model, scene.source, dt=0.9 * dt_crit, steps=steps, precision="f64", dt_critical=dt_crit,
-                    fused=fused)
+                    fused=fused, from_rest=from_rest)
+    assert solver.scheme.wake == from_rest
     if poke is not None:
         u = np.zeros((2, model.n, 2))
         u[0, poke[0]] = poke[1]
         solver.state.u.from_numpy(u)
-    result = solver.run(energy_every=1, frame_every=10, from_rest=from_rest)
+    result = solver.run(energy_every=1, frame_every=10)
     return result, solver.record.read(), solver.state.displacement(steps)
 
 
@@ -91,16 +92,17 @@ def test_a_run_from_rest_is_the_same_bits_as_stepping_every_grain(fused, tables,
     """Dashpots with two realisations' sources side by side, and the contact law on rigid walls, in the
     CPU's strips and in fused launches (a GPU's): traces, frames and the final displacements byte for
     byte, the energy series and tallies too in strips (fused launches' sums come in the order the
-    threads finish, so they agree to round-off, as two runs of them do), while the wake skipped a
-    third of the grain-steps or more."""
+    threads finish, so they agree to round-off, as two runs of them do), while the wake skipped
+    a third of the grain-steps or more (`Result.stepped_share`, against a count of the blocks awake
+    at each step); every grain stepped, the share is 1."""
     model, scene = model_of(realisations=realisations, **tables)
     steps = 60
-    wake = wake_table(model, steps)
-    skipped = np.sum(np.maximum(wake, 0) * WAKE) / (steps * model.n)
-    assert skipped > 0.3
     got = run(model, scene, from_rest=True, fused=fused, steps=steps)
     want = run(model, scene, from_rest=False, fused=fused, steps=steps)
     (a, tally_a, u_a), (b, tally_b, u_b) = got, want
+    awake = np.arange(steps)[:, None] >= np.repeat(wake_table(model, steps), WAKE)[: model.n]   # no correction
+    assert a.stepped_share == pytest.approx(awake.mean(), rel=1e-12) and a.stepped_share < 0.7
+    assert b.stepped_share == 1.0
     assert a.traces.tobytes() == b.traces.tobytes() and np.abs(a.traces).max() > 0
     for key in a.energy:      # fused launches sum in the order the threads finish: round-off apart
         if fused:
@@ -119,7 +121,7 @@ def test_a_run_from_rest_is_the_same_bits_as_stepping_every_grain(fused, tables,
 def test_grains_the_wake_has_not_reached_are_not_stepped(fused):
     """A grain displaced by hand in a block the wake reaches only after the run keeps its displacement
     in a run `from_rest` (it is skipped, as the caller promised rest), and moves when every grain is
-    stepped."""
+    stepped, as it does in a second run of the solver `from_rest` (which goes on from a moving state)."""
     model, scene = model_of()
     steps = 20
     far = int(np.argmax(np.repeat(wake_table(model, steps), WAKE)[: model.n]))
@@ -129,3 +131,21 @@ def test_grains_the_wake_has_not_reached_are_not_stepped(fused):
     *_, u_stepped = run(model, scene, from_rest=False, fused=fused, poke=poke, steps=steps)
     assert np.array_equal(u_skipped[far], [1e-18, 0.0])
     assert not np.array_equal(u_stepped[far], [1e-18, 0.0])
+    dt_crit = 2 / model.omega_max()
+    again = Solver(model, scene.source, dt=0.9 * dt_crit, steps=steps, dt_critical=dt_crit, fused=fused, from_rest=True)
+    again.run(energy_every=steps)
+    u = np.zeros((2, model.n, 2))
+    u[0, far] = u[1, far] = poke[1]
+    again.state.u.from_numpy(u)
+    second = again.run(energy_every=steps)
+    assert second.stepped_share == 1.0 and not np.array_equal(again.state.displacement(steps)[far], [1e-18, 0.0])
+
+
+def test_a_run_that_would_skip_little_carries_no_wake_table():
+    """A box the wave fills within a few steps of its run: more than WAKE_WORTH of the grain-steps
+    would be stepped, so none is skipped and the pass is compiled without the table."""
+    model, scene = model_of({"width": 12e-3, "height": 8e-3})
+    dt_crit = 2 / model.omega_max()
+    solver = Solver(model, scene.source, dt=0.9 * dt_crit, steps=200, dt_critical=dt_crit, from_rest=True)
+    assert not solver.scheme.wake and not hasattr(solver.fields, "wake")
+    assert solver.run(energy_every=50).stepped_share == 1.0

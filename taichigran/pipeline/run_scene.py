@@ -149,7 +149,7 @@ def simulate(scene, *, progress: bool = False, threads: int | None = None, show:
     t0 = time.perf_counter()
     solver = Solver(model, scene.source, dt=dt, steps=steps, precision=scene.run.precision,
                     arch=arch, steps_per_launch=scene.run.steps_per_launch, threads=threads,
-                    dt_critical=dt_crit,
+                    dt_critical=dt_crit, from_rest=True,
                     correction=TimeDispersion.of(dt, 2 / dt_crit, scene.source)
                     if scene.run.time_dispersion == "correct" else None)
     result = propagate(solver, scene, model, dt, steps, progress=progress, show=show, frames_to=frames_to,
@@ -256,9 +256,8 @@ def propagate(solver, scene, model, dt: float, steps: int, *, progress: bool, sh
             if frames_to is not None and frame_every else None)
     report = Progress(scene.name, progress)
     try:
-        control = checkpoints.run_args(solver, sink, report) if checkpoints else {"progress": report}
         result = solver.run(energy_every=energy_every, frame_every=frame_every, on_frame=on_frame, frame_sink=sink,
-                            from_rest=True, **control)
+                            **(checkpoints.run_args(solver, sink, report) if checkpoints else {"progress": report}))
         if sink is not None:
             sink.close(**frame_statics(model))
         return result

@@ -129,7 +129,7 @@ def _model_choices(scene, model, result) -> dict:
         "neighbour_search_in_loop": False, "lattice_normals_compiled_in": model.lattice,
         "uniform_mass_compiled_in": bool(np.all(model.mass == model.mass[0])),
         "steps_per_launch": scene.run.steps_per_launch, "threads": result.threads or "all",
-        "gravity": False,
+        "gravity": False, "grain_steps_stepped": result.stepped_share,
     }
 
 

@@ -21,8 +21,8 @@ class ModelFields:
     wall_overlap [N] vec4, N/m and m, per box edge),
     damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
     receiver_grain [R + 1] (the grain of each trace row, one pad entry), wavelet [steps] (the source's r_n,
-    `upload_wavelet`), wake [ceil(N / WAKE)] i32 (the first step each block of WAKE grains is stepped at,
-    `set_wake`). Receivers sharing a grain share its trace:
+    `upload_wavelet`), wake [ceil(N / WAKE)] i32 (with a wake table: the first step each block of WAKE
+    grains is stepped at, `wake_table`). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 
     def __init__(self, model, scheme: Scheme, patterns=None):
@@ -61,15 +61,8 @@ class ModelFields:
             self.source_flag = _upload(flag, ti.i32)
         self.receiver_grain = _upload(np.append(self.receiver_grains, 0).astype(np.int32), ti.i32)
         self.wavelet = None
-        self.wake = ti.field(ti.i32, shape=-(-n // WAKE))
-
-    def set_wake(self, table: "np.ndarray | None"):
-        """wake: `wake_table`'s blocks, or None: every block stepped from step 0 on (a run that does
-        not start from rest)."""
-        if table is None:
-            self.wake.fill(0)
-        else:
-            self.wake.from_numpy(table)
+        if scheme.wake:
+            self.wake = ti.field(ti.i32, shape=-(-n // WAKE))
 
     def upload_wavelet(self, scheme: Scheme, steps: int, table: "np.ndarray | None" = None):
         """wavelet [steps]: the source's r_n at each step (dimensionless; the force is r_n times
@@ -102,7 +95,7 @@ def wake_table(model, steps: int) -> np.ndarray:
     that can move one of them (at most `steps`: none before the run's end). A step carries motion one
     contact further (each grain's force reads only its neighbours), so a grain h contacts from the
     nearest source grain is exactly at rest, u = v = 0 to the last bit, before step h: stepping it
-    would add exact zeros, so the kernels skip it (`kernels.awake`) and the run is the same bits. This
+    would add exact zeros, so the kernels may skip it (`kernels.awake`), the same bits. This
     holds where rest is force-free, F(0) = 0 on every grain: springs linear in u, and the contact law
     about its non-negative rest overlaps. The nonlinear Hertz law's prestressed contacts balance only
     to the packing's relaxation: there every block is stepped from step 0 (all zeros)."""
@@ -125,6 +118,12 @@ def wake_table(model, steps: int) -> np.ndarray:
         last[reached] = ring
         frontier = reached[last[reached] == ring]       # each grain once, without a sort
     return hop.reshape(blocks, WAKE).min(axis=1)
+
+
+def stepped_share(wake: np.ndarray, n: int, steps: int) -> float:
+    """The share of a run's n x `steps` grain-steps that its wake table (`wake_table`) steps."""
+    sizes = np.minimum(WAKE, n - WAKE * np.arange(len(wake)))
+    return float(np.sum(sizes * (steps - wake.astype(np.int64)))) / (n * steps) if steps > 0 else 1.0
 
 
 def _upload_vectors(array: np.ndarray, dtype):

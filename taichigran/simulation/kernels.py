@@ -24,9 +24,8 @@ grain instead of a second force pass.
 Passes: `fused_steps` (a GPU's: `count` steps per launch, each a parallel loop over the grains; the
 CPU's launches step the same grains in strips, `taichigran.simulation.strips`), `energy` (the staggered K and P after
 the last step), `forces` (the contact forces alone, for tests), `ricker_table` (the source table of
-the Ricker, once before the run). A run from rest steps only the grains that motion can have reached
-(`awake`: the wake table, `fields.wake_table`); those it skips are exactly at rest, so the run is the
-same bits.
+the Ricker, once before the run). A run from rest may step only the grains motion can have reached
+(`awake`, `fields.wake_table`): those it skips are exactly at rest, so the run is the same bits.
 `taichigran.simulation.reference` is the same scheme in NumPy; the tests hold them equal to round-off.
 The argument objects are plain classes: `ti.data_oriented` would hook every attribute look-up, which
 Taichi makes several of per argument at each launch (tens of microseconds a launch).
@@ -79,6 +78,7 @@ class Scheme:
     nonlinear: bool = False        # the Hertz law itself (per-contact packings): `hertz_slot`
     gpu: bool = False              # a GPU: the traces by a parallel loop (`record_traces`), the last
                                    # energy sample a parallel sum (`energy`)
+    wake: bool = False             # blocks of grains stepped from their wake step on (`awake`)
 
     @property
     def paired(self) -> bool:
@@ -92,9 +92,10 @@ class Scheme:
         return not self.paired or self.rotation or self.k_g != 0.0
 
     @classmethod
-    def of(cls, model, source, *, dt: float, precision: str, patterns=None, gpu: bool = False) -> "Scheme":
+    def of(cls, model, source, *, dt: float, precision: str, patterns=None, gpu: bool = False,
+           wake: bool = False) -> "Scheme":
         """The constants of `model`'s step; `patterns`: its `fields.offset_patterns` (None: the table);
-        `gpu`: the arch is a GPU."""
+        `gpu`: the arch is a GPU; `wake`: a wake table (`fields.wake_table`) says where to step."""
         amp = np.asarray(source.direction) * source.amplitude
         return cls(real=ti.f32 if precision == "f32" else ti.f64, n=model.n,
                    slots=model.neighbour.shape[1],
@@ -107,7 +108,7 @@ class Scheme:
                    frequency=float(source.frequency), delay=float(source.delay),
                    amp_x=float(amp[0]), amp_y=float(amp[1]), k_g=float(model.k_g),
                    per_contact=model.per_contact, receivers=len(np.unique(model.receiver_ids)),
-                   nonlinear=model.nonlinear, gpu=gpu)
+                   nonlinear=model.nonlinear, gpu=gpu, wake=wake)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,10 +275,13 @@ def step_grain(sc: ti.template(), model: ti.template(), state: ti.template(), re
 
 
 @ti.func
-def awake(model: ti.template(), i: ti.i32, n: ti.i32):
-    """Whether step n steps grain i: its block of the wake table wakes at or before n (before, its
-    grains are exactly at rest: `fields.wake_table`)."""
-    return model.wake[i // WAKE] <= n
+def awake(sc: ti.template(), model: ti.template(), block: ti.i32, n: ti.i32):
+    """Whether step n steps the WAKE grains of `block`: its wake-table entry is at or before n (before,
+    they are exactly at rest: `fields.wake_table`); always without a table."""
+    on = True
+    if ti.static(sc.wake):
+        on = model.wake[block] <= n
+    return on
 
 
 @ti.func
@@ -394,13 +398,13 @@ def fused_steps(sc: ti.template(), model: ti.template(), state: ti.template(), r
                 for i in range(grains):
                     add_energy(record, hertz_energy(sc, model, state, record, (n0 + k) % 2, i))
             for i in range(grains):
-                if awake(model, i, n0 + k):
+                if awake(sc, model, i // WAKE, n0 + k):
                     add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, ti.static(not sc.nonlinear)),
                                 ti.static(not sc.nonlinear))
             end_sample(record, s + k // period)
         else:
             for i in range(grains):
-                if awake(model, i, n0 + k):
+                if awake(sc, model, i // WAKE, n0 + k):
                     add_tallies(record, step_grain(sc, model, state, record, n0 + k, i, False), False)
         if ti.static(sc.gpu):
             record_traces(sc, model, state, record, n0 + k, sc.receivers * ti.min(grains, 1))

@@ -22,13 +22,14 @@ import taichi as ti
 from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
-from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns, wake_table
+from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns, stepped_share, wake_table
 from taichigran.simulation.kernels import Scheme
 from taichigran.simulation.state import Record, Snapshot, State
 from taichigran.simulation.strips import Strips, strip_steps
 
 CHECKS = 64                            # blow-up checks (and energy read-backs) a run, at most
 CHECK_GRAIN_STEPS = 10_000_000         # and at least this many grain-steps apart (some 0.1 s of stepping)
+WAKE_WORTH = 0.9                       # a run from rest stepping more of its grain-steps steps them all
 
 
 @dataclass
@@ -44,18 +45,23 @@ class Result:
     max_displacement: float = 0.0      # m, largest |u| seen at the energy samples
     threads: "int | None" = None
     raw_traces: "np.ndarray | None" = None  # [n_receivers, stepped, 2] m/s as stepped, when corrected
+    stepped_share: float = 1.0         # of the grain-steps: the rest skipped as at rest (`fields.wake_table`)
 
 
 class Solver:
     """One model stepped from rest; `run` owns the time loop. Fields: `state` (u, v, theta, omega),
     `fields` (the model's arrays), `record` (traces and tallies); compile-time constants: `scheme`.
     With `correction` (a physics.time_dispersion.TimeDispersion) the source is its pre-warped table,
-    `stepped` = steps + its extra steps are run, and the traces come back corrected to `steps`."""
+    `stepped` = steps + its extra steps are run, and the traces come back corrected to `steps`.
+    `from_rest`: its run starts with the state at rest as built (a scene's run, or its resumption
+    from a checkpoint): a step then steps only the blocks of grains that motion can have reached
+    (`fields.wake_table`), the same bits as stepping them all, where that skips at least 1 -
+    WAKE_WORTH of the grain-steps (`stepped_share`: the share stepped)."""
 
     def __init__(self, model, source, *, dt: float, steps: int, precision: str = "f64",
                  arch: str = "cpu", steps_per_launch: int = 8, threads: "int | None" = None,
                  dt_critical: "float | None" = None, fused: "bool | None" = None, correction=None,
-                 strip_width: "int | None" = None):
+                 strip_width: "int | None" = None, from_rest: bool = False):
         t0 = time.perf_counter()
         self.arch = init_taichi(arch, precision, threads)
         self.model, self.source, self.dt, self.steps = model, source, dt, steps
@@ -67,21 +73,28 @@ class Solver:
             raise ValueError(f"Solver: strips are the CPU's launches; on {self.arch} the steps are fused")
         self.precision, self.threads = precision, threads
         self.K = steps_per_launch
+        self.correction = correction
+        self.stepped = steps + (correction.extra_steps if correction else 0)
+        wake = wake_table(model, self.stepped) if from_rest else None
+        self.stepped_share = 1.0 if wake is None else stepped_share(wake, model.n, self.stepped)
+        if self.stepped_share > WAKE_WORTH:    # too few grain-steps skipped to carry a table
+            wake, self.stepped_share = None, 1.0
         patterns = offset_patterns(model)
         self.scheme = Scheme.of(model, source, dt=dt, precision=precision, patterns=patterns,
-                                gpu=self.arch not in CPU_ARCHS)
+                                gpu=self.arch not in CPU_ARCHS, wake=wake is not None)
         self.state = State(model.n, self.scheme.real, model.rotation,
                            slip_slots=self.scheme.slots if self.scheme.nonlinear and model.rotation else 0)
         self.fields = ModelFields(model, self.scheme, patterns)
         if not self.fused:
             self.strips = Strips(model.n, index_reach(model, patterns), self.fields.receiver_grains,
                                  cpu_workers(threads), width=strip_width, single=self.scheme.nonlinear)
-        self.correction = correction
-        self.stepped = steps + (correction.extra_steps if correction else 0)
+        if wake is not None:
+            self.fields.wake.from_numpy(wake)
         self.record = Record(len(self.fields.receiver_grains), self.stepped, self.scheme.real)
         self.fields.upload_wavelet(self.scheme, self.stepped,
                                    correction.source_table(self.stepped) if correction else None)
         self._first_launch = {}        # pass variant -> its compile (s), kept out of the loop time
+        self._runs = 0
         self.setup_time = time.perf_counter() - t0
 
     # --- the passes (thin launchers of `kernels`)
@@ -116,7 +129,7 @@ class Solver:
     # --- the time loop
 
     def run(self, *, energy_every: int, frame_every: int = 0, progress=None, on_frame=None,
-            frame_sink=None, start: "Snapshot | None" = None, on_stop=None, from_rest: bool = False) -> Result:
+            frame_sink=None, start: "Snapshot | None" = None, on_stop=None) -> Result:
         """Advance `stepped` steps. Energy samples every `energy_every` steps and after the last, taken
         by the step that follows each (kernels.grain_energy), checked for a blow-up at most CHECKS
         times a run and CHECK_GRAIN_STEPS apart (a small model runs in one launch). Wavefield frames
@@ -126,12 +139,12 @@ class Solver:
         else they are kept in memory. `start` (a `snapshot` taken at a stop of a run of the same
         model and stops; frames then only to a `frame_sink` holding those before it): go on from its
         step, the same steps in the same launches as a run from rest. `on_stop(n)` after each stop
-        (e.g. a checkpoint: `snapshot(n)`). `from_rest`: the state is at rest as built (a scene's run,
-        or `start` a snapshot of one): each step steps only the blocks of grains that motion can have
-        reached by then (`fields.wake_table`), the same bits as stepping them all; else all of them."""
-        t_wake = time.perf_counter()
-        self.fields.set_wake(wake_table(self.model, self.stepped) if from_rest else None)
-        self.setup_time += time.perf_counter() - t_wake
+        (e.g. a checkpoint: `snapshot(n)`). A second run of a solver `from_rest` goes on from a
+        moving state: it steps every grain."""
+        if self.scheme.wake and self._runs and start is None:
+            self.fields.wake.fill(0)
+            self.stepped_share = 1.0
+        self._runs += 1
         every = self.sample_period(energy_every)
         n_samples = -(-self.stepped // every) + 1           # steps 0, every, ... below stepped; the end
         check_every = max(every, -(-self.stepped // CHECKS), CHECK_GRAIN_STEPS // self.model.n)
@@ -254,7 +267,8 @@ class Solver:
                       energy=series, frames=frames,
                       steps=self.steps, dt=self.dt, wall=wall,
                       opened_contact_steps=int(tally["open_contact_steps"]),
-                      max_displacement=tally["max_displacement"], threads=self.threads)
+                      max_displacement=tally["max_displacement"], threads=self.threads,
+                      stepped_share=self.stepped_share)
 
     def _check(self, n: int, kin: float, pot: float, work: float):
         """Stop a blow-up before it writes garbage. The discrete energy H = K + P equals the source

@@ -16,7 +16,19 @@ import numpy as np
 import taichi as ti
 
 from taichigran.backend import CPU_TASK
-from taichigran.simulation.kernels import ABSORBED, KIN, OPEN, POT, TALLY, U2, WAKE, WORK, hertz_energy, step_grain
+from taichigran.simulation.kernels import (
+    ABSORBED,
+    KIN,
+    OPEN,
+    POT,
+    TALLY,
+    U2,
+    WAKE,
+    WORK,
+    awake,
+    hertz_energy,
+    step_grain,
+)
 
 STRIP_GRAINS = 2048        # least grains a strip (`Strips`): a step of it outlasts the items' hand-over
 MOST_STRIPS = 64
@@ -101,8 +113,8 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
                 g[KIN] += e[0]
                 g[POT] += e[1]
                 u2 = ti.max(u2, e[2])
-        for blk in range(lo // WAKE, (hi + WAKE - 1) // WAKE):       # the blocks motion has reached
-            if model.wake[blk] <= n:
+        for blk in range(lo // WAKE, (hi + WAKE - 1) // WAKE):       # those motion has reached
+            if awake(sc, model, blk, n):
                 for i in range(ti.max(blk * WAKE, lo), ti.min(blk * WAKE + WAKE, hi)):
                     gi = step_grain(sc, model, state, record, n, i, ti.static(not sc.nonlinear))
                     u2 = ti.max(u2, gi[U2])
@@ -111,7 +123,7 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
         strip_sample(record, strips, t, n // every, g)
     else:
         for blk in range(lo // WAKE, (hi + WAKE - 1) // WAKE):
-            if model.wake[blk] <= n:
+            if awake(sc, model, blk, n):
                 for i in range(ti.max(blk * WAKE, lo), ti.min(blk * WAKE + WAKE, hi)):
                     g += step_grain(sc, model, state, record, n, i, False)
     strips.tally[t][0] += g[WORK]
