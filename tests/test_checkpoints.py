@@ -2,6 +2,7 @@
 interrupted (Ctrl-C) after a checkpoint, resumed, gives the traces, energy series and frames of a run
 that was never stopped, to the bit, in f64 and f32; a checkpoint of another scene or code is refused
 in one line; the float results do not depend on how the steps are grouped into launches."""
+import json
 import os
 import shutil
 import signal
@@ -16,7 +17,7 @@ from taichigran.cli import main
 from taichigran.io import checkpoint
 from taichigran.pipeline import checkpoints
 from taichigran.pipeline.run_scene import prepare
-from taichigran.simulation.solver import Solver
+from taichigran.simulation.solver import WAKE_WORTH, Solver
 
 SCENE = """
 name = "tiny"
@@ -33,6 +34,7 @@ position = [3e-3, 2e-3]
 position = [5e-3, 2e-3]
 [run]
 duration = 8e-6
+dt_safety = 0.25           # a frame every second step (the kill below is timed in steps and frames)
 precision = "{precision}"
 checkpoint_interval = 1e-9
 [output]
@@ -114,6 +116,39 @@ def test_an_interrupted_f32_run_with_rotation_resumed_is_bit_identical(tmp_path,
     assert f"resumed at step {step}" in err.splitlines()[-1]          # the progress line
     assert main(["scene", str(path), "--out", str(tmp_path / "ref"), "--quiet", *ARGS]) == 0
     assert_same_run(tmp_path / "out", tmp_path / "ref")
+
+
+WIDE = """
+name = "wide"
+[packing]
+width = 40e-3
+height = 40e-3
+[source]
+position = [20e-3, 20e-3]
+[[receivers]]
+position = [23e-3, 20e-3]
+[run]
+duration = 10e-6
+checkpoint_interval = 1e-9
+[output]
+frame_interval = 0.5e-6
+"""
+
+
+def test_a_resumed_run_that_skips_grains_at_rest_is_bit_identical(tmp_path, monkeypatch):
+    """A box wide enough that its wave reaches only part of it within the run, so the pass carries the
+    wake table (`model_choices` `grain_steps_stepped` below WAKE_WORTH): interrupted after its third
+    checkpoint and resumed, the same bits as an uninterrupted run."""
+    path = tmp_path / "wide.toml"
+    path.write_text(WIDE)
+    real = interrupt_after_checkpoints(monkeypatch, 3)
+    assert main(["scene", str(path), "--out", str(tmp_path / "out"), "--quiet", *ARGS]) == 130
+    monkeypatch.setattr(checkpoints.Checkpoints, "on_stop", real)
+    assert main(["scene", str(path), "--out", str(tmp_path / "out"), "--resume", "--quiet", *ARGS]) == 0
+    assert main(["scene", str(path), "--out", str(tmp_path / "ref"), "--quiet", *ARGS]) == 0
+    assert_same_run(tmp_path / "out", tmp_path / "ref")
+    share = json.loads((tmp_path / "ref" / "summary.json").read_text())["model_choices"]["grain_steps_stepped"]
+    assert share < WAKE_WORTH
 
 
 def one_line_error(capsys) -> str:

@@ -9,6 +9,7 @@ from conftest import make_scene
 from scipy.sparse.csgraph import shortest_path
 
 from taichigran.geometry.build import build_packing
+from taichigran.physics.time_dispersion import TimeDispersion
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.fields import wake_table
 from taichigran.simulation.kernels import WAKE
@@ -69,12 +70,14 @@ def test_wake_table_steps_everything_where_rest_is_not_force_free():
     assert not wake_table(stretched, 40).any()
 
 
-def run(model, scene, *, from_rest, fused, poke=None, steps=60):
-    """Traces, energy series, frames and tallies of `steps` steps at 0.9 of the critical step; `poke`:
-    (grain, displacement) set in the state before the run."""
+def run(model, scene, *, from_rest, fused, poke=None, steps=60, precision="f64", correct=False):
+    """Traces, energy series, frames and tallies of `steps` steps at 0.9 of the critical step (with
+    `correct`, the time-dispersion correction: more steps stepped); `poke`: (grain, displacement) set
+    in the state before the run."""
     dt_crit = 2 / model.omega_max()
-    solver = Solver(model, scene.source, dt=0.9 * dt_crit, steps=steps, precision="f64", dt_critical=dt_crit,
-                    fused=fused, from_rest=from_rest)
+    correction = TimeDispersion.of(0.9 * dt_crit, 2 / dt_crit, scene.source) if correct else None
+    solver = Solver(model, scene.source, dt=0.9 * dt_crit, steps=steps, precision=precision, dt_critical=dt_crit,
+                    fused=fused, from_rest=from_rest, correction=correction)
     assert solver.scheme.wake == from_rest
     if poke is not None:
         u = np.zeros((2, model.n, 2))
@@ -84,26 +87,41 @@ def run(model, scene, *, from_rest, fused, poke=None, steps=60):
     return result, solver.record.read(), solver.state.displacement(steps)
 
 
+RANDOM_ROTATING = {"packing": {"kind": "random", "radius_spread": 0.2, "target_porosity": 0.15, "width": 30e-3,
+                               "height": 30e-3},
+                   "material": {"shear_stiffness": 1e9}}
+CASES = {"dashpots-two-sources": ({"boundary": {"kind": "absorbing"}}, 2, {}),
+         "contact-law": ({"material": {"contact_law": "contact"}}, 1, {}),
+         "random-rotation": (RANDOM_ROTATING, 1, {"steps": 25}),
+         "layer-f32-corrected": ({"boundary": {"kind": "layer", "layer_grains": 8}}, 1,
+                                 {"steps": 40, "precision": "f32", "correct": True})}
+
+
 @pytest.mark.parametrize("fused", [False, True], ids=["strips", "fused"])
-@pytest.mark.parametrize("tables, realisations", [({"boundary": {"kind": "absorbing"}}, 2),
-                                                  ({"material": {"contact_law": "contact"}}, 1)],
-                         ids=["dashpots-two-sources", "contact-law"])
-def test_a_run_from_rest_is_the_same_bits_as_stepping_every_grain(fused, tables, realisations):
-    """Dashpots with two realisations' sources side by side, and the contact law on rigid walls, in the
-    CPU's strips and in fused launches (a GPU's): traces, frames and the final displacements byte for
-    byte, the energy series and tallies too in strips (fused launches' sums come in the order the
-    threads finish, so they agree to round-off, as two runs of them do), while the wake skipped
-    a third of the grain-steps or more (`Result.stepped_share`, against a count of the blocks awake
-    at each step); every grain stepped, the share is 1."""
-    model, scene = model_of(realisations=realisations, **tables)
-    steps = 60
-    got = run(model, scene, from_rest=True, fused=fused, steps=steps)
-    want = run(model, scene, from_rest=False, fused=fused, steps=steps)
+@pytest.mark.parametrize("case", CASES)
+def test_a_run_from_rest_is_the_same_bits_as_stepping_every_grain(fused, case):
+    """Dashpots with two realisations' sources side by side, the contact law on rigid walls, a random
+    packing (its neighbour table and normals) with shear springs and rotation, and the graded layer in
+    f32 with the time-dispersion correction, in the CPU's strips and in fused launches (a GPU's):
+    traces (raw ones too), frames and the final displacements byte for byte, the energy series and
+    tallies too in strips (fused launches' sums come in the order the threads finish, so they agree to
+    round-off, as two runs of them do), while the wake skipped a third of the grain-steps or more
+    (`Result.stepped_share`, against a count of the blocks awake at each step); every grain stepped,
+    the share is 1. (That stepping every grain gives the scheme's answer is the rest of the suite's:
+    the reference stepper, the modal solution.)"""
+    tables, realisations, options = CASES[case]
+    tables = dict(tables)
+    model, scene = model_of(tables.pop("packing", None), realisations, **tables)
+    got = run(model, scene, from_rest=True, fused=fused, **options)
+    want = run(model, scene, from_rest=False, fused=fused, **options)
     (a, tally_a, u_a), (b, tally_b, u_b) = got, want
-    awake = np.arange(steps)[:, None] >= np.repeat(wake_table(model, steps), WAKE)[: model.n]   # no correction
+    stepped = options.get("steps", 60) + (a.raw_traces.shape[1] - a.steps if a.raw_traces is not None else 0)
+    awake = np.arange(stepped)[:, None] >= np.repeat(wake_table(model, stepped), WAKE)[: model.n]
     assert a.stepped_share == pytest.approx(awake.mean(), rel=1e-12) and a.stepped_share < 0.7
     assert b.stepped_share == 1.0
     assert a.traces.tobytes() == b.traces.tobytes() and np.abs(a.traces).max() > 0
+    if options.get("correct"):
+        assert a.raw_traces.tobytes() == b.raw_traces.tobytes()
     for key in a.energy:      # fused launches sum in the order the threads finish: round-off apart
         if fused:
             assert np.allclose(a.energy[key], b.energy[key], rtol=1e-13, atol=0), key

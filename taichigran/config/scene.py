@@ -34,7 +34,7 @@ TIME_DISPERSION = ("correct", "none")
 # time-dispersion correction unless contacts may open, and then the largest dt_safety that keeps the
 # bundled scenes of each boundary kind within 0.5 % trace error (the plain scheme: 0.1, 4.9 %).
 TIME_DISPERSION_DEFAULT = {"bonded": "correct", "contact": "none", "hertz": "correct"}
-DT_SAFETY_DEFAULT = {"none": 0.1, "rigid": 0.9, "free": 0.9, "layer": 0.9, "absorbing": 0.25}
+DT_SAFETY_DEFAULT = {"none": 0.1, "rigid": 0.9, "free": 0.9, "layer": 0.9, "absorbing": 0.35}
 
 
 @dataclass(frozen=True)

@@ -106,6 +106,13 @@ class TimeDispersion:
         return cls(dt, omega_max, source.frequency, source.delay)
 
     @property
+    def damping_factor(self) -> float:
+        """1 / cos(w~_0 dt / 2), w~_0 the discrete frequency of the source's centre (W(w~_0) = 2 pi f):
+        the mid-step dashpot acts at W as c cos(w~ dt / 2), so a run scaled by this damps as c at
+        the centre frequency (docs/time_dispersion.md, 'Where it is not exact')."""
+        return 1 / math.sqrt(1 - min(math.pi * self.frequency * self.dt, 0.99) ** 2)
+
+    @property
     def delay_steps(self) -> int:
         """n_d: the run's pre-warped wavelet is centred on step n_d = ceil(delay / dt)."""
         return math.ceil(self.delay / self.dt - 1e-9)

@@ -63,10 +63,11 @@ def _time_dispersion_summary(model, solver, result) -> dict:
     """What the correction did, and where it is not exact (docs/time_dispersion.md)."""
     if solver.correction is None:
         return {"mode": "none"}
-    inexact = {"dashpots or layer: the mid-step damping acts as c cos(w~ dt / 2)": model.damped,
+    inexact = {"dashpots or layer: the mid-step damping acts as c cos(w~ dt / 2), scaled by damping_factor "
+               "to be c at the source frequency": model.damped,
                "contacts opened: the contact law is not linear": result.opened_contact_steps > 0}
     return {"mode": "correct", **dataclasses.asdict(solver.correction), "steps_stepped": solver.stepped,
-            "source_delay_steps": solver.correction.delay_steps,
+            "source_delay_steps": solver.correction.delay_steps, "damping_factor": solver.damping_scale,
             "not_exact": [why for why, hit in inexact.items() if hit]}
 
 

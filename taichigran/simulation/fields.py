@@ -1,7 +1,7 @@
 """The Model's arrays as Taichi fields in the run's precision, laid out for the kernels of
 `taichigran.simulation.kernels` (`ModelFields`), the offset patterns that stand for a lattice's
 neighbour table (`offset_patterns`), and the wake table of the grains a run from rest must step
-(`wake_table`). SI units."""
+(`wake_table`, the share of grain-steps it steps: `stepped_share`). SI units."""
 # no `from __future__ import annotations` here: Taichi reads annotations as objects
 
 import numpy as np
@@ -19,13 +19,15 @@ class ModelFields:
     k_g, per_contact), radius [N] m (rotation, nonlinear Hertz), h_i = dt/I [N] and inertia [N] kg m^2
     (rotation), wall_k [N] vec2 N/m (walls; with the contact law or nonlinear Hertz also wall_edge_k and
     wall_overlap [N] vec4, N/m and m, per box edge),
-    damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped), source_flag [N] (several sources),
+    damping c [N] vec2 kg/s and a = c dt / 2m [N] vec2 (damped; c times `damping_scale`), source_flag [N]
+    (several sources),
     receiver_grain [R + 1] (the grain of each trace row, one pad entry), wavelet [steps] (the source's r_n,
     `upload_wavelet`), wake [ceil(N / WAKE)] i32 (with a wake table: the first step each block of WAKE
     grains is stepped at, `wake_table`). Receivers sharing a grain share its trace:
     `receiver_grains` are the distinct grains, `receiver_index` the row of each receiver."""
 
-    def __init__(self, model, scheme: Scheme, patterns=None):
+    def __init__(self, model, scheme: Scheme, patterns=None, damping_scale: float = 1.0,
+                 wake: "np.ndarray | None" = None):
         real, dt, n = scheme.real, scheme.dt, model.n
         self.receiver_grains, self.receiver_index = np.unique(model.receiver_ids, return_inverse=True)
         if scheme.patterned:
@@ -52,9 +54,10 @@ class ModelFields:
             if scheme.contact_law or scheme.nonlinear:
                 self.wall_edge_k = _upload_vectors(model.wall_edge_k, real)
                 self.wall_overlap = _upload_vectors(model.wall_overlap, real)
-        if scheme.damped:
-            self.damping = _upload(model.damping, real, vector=True)
-            self.a = _upload(model.damping * dt / (2 * model.mass[:, None]), real, vector=True)
+        if scheme.damped:                       # times `damping_scale` (the correction's `damping_factor`)
+            damping = model.damping * damping_scale
+            self.damping = _upload(damping, real, vector=True)
+            self.a = _upload(damping * dt / (2 * model.mass[:, None]), real, vector=True)
         if scheme.multi_source:
             flag = np.zeros(n, np.int32)
             flag[model.source_ids] = 1
@@ -62,7 +65,7 @@ class ModelFields:
         self.receiver_grain = _upload(np.append(self.receiver_grains, 0).astype(np.int32), ti.i32)
         self.wavelet = None
         if scheme.wake:
-            self.wake = ti.field(ti.i32, shape=-(-n // WAKE))
+            self.wake = _upload(wake, ti.i32)
 
     def upload_wavelet(self, scheme: Scheme, steps: int, table: "np.ndarray | None" = None):
         """wavelet [steps]: the source's r_n at each step (dimensionless; the force is r_n times
@@ -105,7 +108,7 @@ def wake_table(model, steps: int) -> np.ndarray:
         return np.zeros(blocks, np.int32)
     hop = np.full(blocks * WAKE, steps, np.int32)        # contacts from a source, `steps`: beyond reach
     last = np.zeros(model.n, np.int32)                   # scratch: which entry of a ring wrote a grain last
-    frontier = np.unique(model.source_ids)
+    frontier = np.union1d(model.source_ids, [model.source_id])
     hop[frontier] = 0
     for h in range(1, steps):                            # breadth first, one ring of contacts a step
         reached = model.neighbour[frontier].ravel()

@@ -29,7 +29,8 @@ from taichigran.simulation.strips import Strips, strip_steps
 
 CHECKS = 64                            # blow-up checks (and energy read-backs) a run, at most
 CHECK_GRAIN_STEPS = 10_000_000         # and at least this many grain-steps apart (some 0.1 s of stepping)
-WAKE_WORTH = 0.9                       # a run from rest stepping more of its grain-steps steps them all
+WAKE_WORTH = 0.75                      # a run from rest stepping more of its grain-steps steps them all
+                                       # (84 % stepped gave no measurable gain: docs/benchmarks.md)
 
 
 @dataclass
@@ -52,7 +53,8 @@ class Solver:
     """One model stepped from rest; `run` owns the time loop. Fields: `state` (u, v, theta, omega),
     `fields` (the model's arrays), `record` (traces and tallies); compile-time constants: `scheme`.
     With `correction` (a physics.time_dispersion.TimeDispersion) the source is its pre-warped table,
-    `stepped` = steps + its extra steps are run, and the traces come back corrected to `steps`.
+    `stepped` = steps + its extra steps are run, the damping is scaled by its `damping_factor`
+    (`damping_scale`), and the traces come back corrected to `steps`.
     `from_rest`: its run starts with the state at rest as built (a scene's run, or its resumption
     from a checkpoint): a step then steps only the blocks of grains that motion can have reached
     (`fields.wake_table`), the same bits as stepping them all, where that skips at least 1 -
@@ -84,17 +86,16 @@ class Solver:
                                 gpu=self.arch not in CPU_ARCHS, wake=wake is not None)
         self.state = State(model.n, self.scheme.real, model.rotation,
                            slip_slots=self.scheme.slots if self.scheme.nonlinear and model.rotation else 0)
-        self.fields = ModelFields(model, self.scheme, patterns)
+        self.damping_scale = correction.damping_factor if correction is not None and model.damped else 1.0
+        self.fields = ModelFields(model, self.scheme, patterns, self.damping_scale, wake)
         if not self.fused:
             self.strips = Strips(model.n, index_reach(model, patterns), self.fields.receiver_grains,
                                  cpu_workers(threads), width=strip_width, single=self.scheme.nonlinear)
-        if wake is not None:
-            self.fields.wake.from_numpy(wake)
         self.record = Record(len(self.fields.receiver_grains), self.stepped, self.scheme.real)
         self.fields.upload_wavelet(self.scheme, self.stepped,
                                    correction.source_table(self.stepped) if correction else None)
         self._first_launch = {}        # pass variant -> its compile (s), kept out of the loop time
-        self._runs = 0
+        self._at_rest = True           # the state as built (`run` from it, or from a snapshot of such a run)
         self.setup_time = time.perf_counter() - t0
 
     # --- the passes (thin launchers of `kernels`)
@@ -141,10 +142,10 @@ class Solver:
         step, the same steps in the same launches as a run from rest. `on_stop(n)` after each stop
         (e.g. a checkpoint: `snapshot(n)`). A second run of a solver `from_rest` goes on from a
         moving state: it steps every grain."""
-        if self.scheme.wake and self._runs and start is None:
+        if self.scheme.wake and not self._at_rest and start is None:
             self.fields.wake.fill(0)
             self.stepped_share = 1.0
-        self._runs += 1
+        self._at_rest = False
         every = self.sample_period(energy_every)
         n_samples = -(-self.stepped // every) + 1           # steps 0, every, ... below stepped; the end
         check_every = max(every, -(-self.stepped // CHECKS), CHECK_GRAIN_STEPS // self.model.n)

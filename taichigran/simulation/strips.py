@@ -113,24 +113,31 @@ def strip_step(sc: ti.template(), model: ti.template(), state: ti.template(), re
                 g[KIN] += e[0]
                 g[POT] += e[1]
                 u2 = ti.max(u2, e[2])
-        for blk in range(lo // WAKE, (hi + WAKE - 1) // WAKE):       # those motion has reached
-            if awake(sc, model, blk, n):
-                for i in range(ti.max(blk * WAKE, lo), ti.min(blk * WAKE + WAKE, hi)):
-                    gi = step_grain(sc, model, state, record, n, i, ti.static(not sc.nonlinear))
-                    u2 = ti.max(u2, gi[U2])
-                    g += gi
+        g, u2 = step_range(sc, model, state, record, n, lo, hi, g, u2, ti.static(not sc.nonlinear))
         g[U2] = u2
         strip_sample(record, strips, t, n // every, g)
     else:
-        for blk in range(lo // WAKE, (hi + WAKE - 1) // WAKE):
-            if awake(sc, model, blk, n):
-                for i in range(ti.max(blk * WAKE, lo), ti.min(blk * WAKE + WAKE, hi)):
-                    g += step_grain(sc, model, state, record, n, i, False)
+        g, _ = step_range(sc, model, state, record, n, lo, hi, g, 0.0, False)
     strips.tally[t][0] += g[WORK]
     strips.tally[t][1] += g[ABSORBED]
     strips.tally[t][2] += g[OPEN]
     for r in range(strips.rows[t], strips.rows[t + 1]):
         record.trace[r, n] = state.v[model.receiver_grain[r]]
+
+
+@ti.func
+def step_range(sc: ti.template(), model: ti.template(), state: ti.template(), record: ti.template(), n: ti.i32,
+               lo: ti.i32, hi: ti.i32, g, u2, sample: ti.template()):
+    """Step n of grains lo ... hi - 1 in the blocks motion has reached (`kernels.awake`), their tallies
+    added to g and, with `sample`, their largest |u|^2 to u2 (in grain order)."""
+    for blk in range(lo // WAKE, (hi + WAKE - 1) // WAKE):
+        if awake(sc, model, blk, n):
+            for i in range(ti.max(blk * WAKE, lo), ti.min(blk * WAKE + WAKE, hi)):
+                gi = step_grain(sc, model, state, record, n, i, sample)
+                if ti.static(sample):
+                    u2 = ti.max(u2, gi[U2])
+                g += gi
+    return g, u2
 
 
 @ti.func
