@@ -1,6 +1,7 @@
 """The time-dispersion transforms (taichigran/physics/time_dispersion.py, docs/time_dispersion.md)
 against exact time-continuous answers: one oscillator, and a small lattice by its modes (the
 eigendecomposition of M^-1 K, each mode's continuous-time response to the Ricker in closed form)."""
+import dataclasses
 import math
 
 import numpy as np
@@ -12,9 +13,11 @@ from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.physics import time_dispersion as td
 from taichigran.physics.wavelet import ricker
+from taichigran.pipeline import bench
 from taichigran.pipeline.run_scene import run_scene, simulate
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.reference import integrate
+from taichigran.simulation.solver import Solver
 
 F0, DELAY, D = 400e3, 1.2 / 400e3, 0.70e-3
 
@@ -178,3 +181,32 @@ def test_dtft_at_any_frequency_is_the_direct_sum():
         w = rng.uniform(-math.pi / dt, 3 * math.pi / dt, 300)
         direct = dt * np.exp(-1j * np.outer(w, dt / 2 + np.arange(nt) * dt)) @ x.T
         assert np.max(abs(td.dtft(x, dt, w, t0=dt / 2) - direct.T)) < 1e-9 * np.max(abs(direct))
+
+
+def test_dashpots_of_a_corrected_run_are_scaled_to_be_exact_at_the_source_frequency():
+    """The mid-step dashpot acts as c cos(w~ dt / 2) at W: a corrected run steps it as c times
+    damping_factor = 1 / sqrt(1 - (pi f dt)^2) (recorded in summary.json), which on a 20 mm dashpot
+    box at dt_safety 0.6 leaves under 0.6 of the trace error the unscaled dashpot gives (measured 0.84 %
+    against 1.65 %, 0.51) against the time-continuous answer (Richardson's extrapolation of plain runs at 0.01 and
+    0.005); the energy budget balances with the scaled dashpots."""
+    def scene(safety, mode="none"):
+        return make_scene(packing={"width": 20e-3, "height": 20e-3}, boundary={"kind": "absorbing"},
+                          source={"position": [10e-3, 10e-3]}, receivers=[{"position": [13.5e-3, 10e-3]}],
+                          run={"duration": 40e-6, "dt_safety": safety, "time_dispersion": mode},
+                          output={"frame_interval": 0.0, "energy_samples": 4})
+
+    truth, _ = bench._reference(scene)
+    sim = simulate(scene(0.6, "correct"))
+    r, correction = sim.result, td.TimeDispersion.of(sim.result.dt, 2 / sim.summary["dt_critical"], sim.scene.source)
+    factor = correction.damping_factor
+    assert factor == pytest.approx(1 / math.sqrt(1 - (math.pi * F0 * r.dt) ** 2)) and factor > 1.03
+    assert sim.summary["time_dispersion"]["damping_factor"] == factor
+    assert sim.summary["energy"]["balance_error_relative"] < 1e-10
+    unscaled = dataclasses.replace(sim.model, damping=sim.model.damping / factor)    # stepped as c exactly
+    solver = Solver(unscaled, sim.scene.source, dt=r.dt, steps=r.steps, dt_critical=sim.summary["dt_critical"],
+                    correction=correction)
+    plain = solver.run(energy_every=r.steps)
+    ref = truth(r.t)
+    error = np.linalg.norm(r.traces - ref) / np.linalg.norm(ref)
+    error_unscaled = np.linalg.norm(plain.traces - ref) / np.linalg.norm(ref)
+    assert error < 0.6 * error_unscaled and error_unscaled > 1e-3
