@@ -205,6 +205,9 @@ def test_dashpots_of_a_corrected_run_are_scaled_to_be_exact_at_the_source_freque
     unscaled = dataclasses.replace(sim.model, damping=sim.model.damping / factor)    # stepped as c exactly
     solver = Solver(unscaled, sim.scene.source, dt=r.dt, steps=r.steps, dt_critical=sim.summary["dt_critical"],
                     correction=correction)
+    damping = solver.fields.damping.to_numpy()          # what the pass steps: c times the factor
+    assert np.allclose(damping, sim.model.damping, rtol=1e-14, atol=0)
+    assert np.allclose(solver.fields.a.to_numpy(), damping * r.dt / (2 * sim.model.mass[:, None]), rtol=1e-14, atol=0)
     plain = solver.run(energy_every=r.steps)
     ref = truth(r.t)
     error = np.linalg.norm(r.traces - ref) / np.linalg.norm(ref)

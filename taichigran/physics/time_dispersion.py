@@ -109,7 +109,8 @@ class TimeDispersion:
     def damping_factor(self) -> float:
         """1 / cos(w~_0 dt / 2), w~_0 the discrete frequency of the source's centre (W(w~_0) = 2 pi f):
         the mid-step dashpot acts at W as c cos(w~ dt / 2), so a run scaled by this damps as c at
-        the centre frequency (docs/time_dispersion.md, 'Where it is not exact')."""
+        the centre frequency (docs/time_dispersion.md, 'Where it is not exact'). The clamp only guards
+        a source above the step's band, which a scene's checks refuse."""
         return 1 / math.sqrt(1 - min(math.pi * self.frequency * self.dt, 0.99) ** 2)
 
     @property
