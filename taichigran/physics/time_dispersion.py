@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 SILENT = 1e-13                         # of its peak: the source's spectrum above its band is nothing
+CHUNK = 16     # traces transformed at a time: 6 against 31 ms for 192 traces (docs/time_dispersion.md)
 
 
 def warped(omega_tilde, dt: float):
@@ -63,27 +64,48 @@ def smooth_step(x):
 
 
 def dtft(x: np.ndarray, dt: float, omega: np.ndarray, t0: float = 0.0, spread: int = 10) -> np.ndarray:
-    """X(w) = dt sum_n x_n exp(-i w (t0 + n dt)) at any frequencies w [K] for x [..., nt], by Gaussian
-    gridding (Greengard & Lee 2004, SIAM Rev. 46, 443-454): with m = n - nt/2, sum_m x_m e^{-i m th} =
-    sum_m (x_m e^{tau m^2}) e^{-tau m^2} e^{-i m th}, and e^{-tau m^2} is the Fourier series of a
-    Gaussian of th; so X is the FFT of the deconvolved samples on a twice finer grid of th = w dt,
-    smoothed by that Gaussian over 2 `spread` grid points about each w. Relative error about 1e-10."""
+    """X(w) = dt sum_n x_n exp(-i w (t0 + n dt)) at any frequencies w [K] for x [..., nt] (`Gridding`)."""
     x = np.asarray(x, float)
-    nt = x.shape[-1]
-    half, size = nt // 2, _fft_size(2 * nt)
-    ratio = size / nt
-    tau = math.pi * spread / (nt ** 2 * ratio * (ratio - 0.5))
-    grid = np.fft.fft(x * np.exp(tau * (np.arange(nt) - half) ** 2), size)
-    grid *= np.exp(2j * np.pi * half * np.arange(size) / size)
-    theta = np.mod(np.asarray(omega, float) * dt, 2 * np.pi)
-    near = np.floor(theta * size / (2 * np.pi)).astype(np.int64)[:, None] + np.arange(1 - spread, spread + 1)
-    weight = np.exp(-(theta[:, None] - 2 * np.pi * near / size) ** 2 / (4 * tau))
-    k = len(theta)                                   # the smoothing as one sparse product [K, size]
-    smooth = sp.csr_matrix((weight.ravel(), np.mod(near, size).ravel(), np.arange(0, 2 * spread * k + 1, 2 * spread)),
-                           shape=(k, size))
-    out = (smooth @ grid.reshape(-1, size).T).T.reshape(x.shape[:-1] + (k,))
-    scale = dt * math.pi / (size * math.sqrt(math.pi * tau))
-    return scale * out * np.exp(-1j * (theta * half + np.asarray(omega, float) * t0))
+    rows = x.reshape(-1, x.shape[-1])
+    return Gridding.of(x.shape[-1], dt, omega, t0, spread)(rows).T.reshape(x.shape[:-1] + (len(omega),))
+
+
+@dataclass(frozen=True)
+class Gridding:
+    """The DTFT X(w) = dt sum_n x_n exp(-i w (t0 + n dt)) of records of nt samples at frequencies w [K],
+    by Gaussian gridding (Greengard & Lee 2004, SIAM Rev. 46, 443-454): with m = n - nt/2, sum_m x_m
+    e^{-i m th} = sum_m (x_m e^{tau m^2}) e^{-tau m^2} e^{-i m th}, and e^{-tau m^2} is the Fourier
+    series of a Gaussian of th; so X is the FFT of the deconvolved samples (`pre`, each at index m of
+    a twice longer record, m < 0 wrapped) smoothed by that Gaussian over 2 `spread` grid points about
+    each th = w dt (`smooth`, a sparse [K, size] matrix), times `post`. Relative error about 1e-10."""
+    size: int
+    at: np.ndarray          # [nt] the index of sample n in the padded record: (n - nt/2) mod size
+    pre: np.ndarray         # [nt] e^{tau m^2}
+    smooth: sp.csr_matrix   # [K, size] the Gaussian's weights
+    post: np.ndarray        # [K] complex: the Gaussian's scale, dt and the phase of t0 + m dt
+
+    @classmethod
+    def of(cls, nt: int, dt: float, omega: np.ndarray, t0: float = 0.0, spread: int = 10) -> Gridding:
+        half, size = nt // 2, _fft_size(2 * nt)
+        ratio = size / nt
+        tau = math.pi * spread / (nt ** 2 * ratio * (ratio - 0.5))
+        m = np.arange(nt) - half
+        omega = np.asarray(omega, float)
+        theta = np.mod(omega * dt, 2 * np.pi)
+        near = np.floor(theta * size / (2 * np.pi)).astype(np.int64)[:, None] + np.arange(1 - spread, spread + 1)
+        weight = np.exp(-(theta[:, None] - 2 * np.pi * near / size) ** 2 / (4 * tau))
+        rows = np.arange(0, weight.size + 1, 2 * spread)                   # 2 spread weights a frequency
+        smooth = sp.csr_matrix((weight.ravel(), np.mod(near, size).ravel(), rows), shape=(len(theta), size))
+        post = dt * math.pi / (size * math.sqrt(math.pi * tau)) * np.exp(-1j * (theta * half + omega * t0))
+        return cls(size, np.mod(m, size), np.exp(tau * m ** 2), smooth, post)
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        """The spectra [K, m] (complex) of the records `rows` [m, nt]; best a few rows at a time
+        (`CHUNK`): the FFT's grid then stays in cache."""
+        padded = np.zeros((len(rows), self.size))
+        padded[:, self.at] = rows * self.pre
+        grid = np.ascontiguousarray(np.fft.fft(padded).T)         # [size, m]: re and im side by side
+        return (self.smooth @ grid.view(float)).view(complex) * self.post[:, None]
 
 
 @dataclass(frozen=True)
@@ -139,9 +161,9 @@ class TimeDispersion:
         (v_{n-1/2} + v_{n+1/2}) / 2 at t_n, spectrum cos(w~ dt / 2) V(W); "half": v_{n+1/2} at
         (n + 1/2) dt, spectrum V(W). Samples past `steps` are tapered off before transforming."""
         x = np.asarray(traces, float)
-        nt = x.shape[-1]
-        if nt > steps:
-            x = x * smooth_step((np.arange(nt) - steps) / (nt - steps))
+        lead, nt = x.shape[:-1], x.shape[-1]
+        rows = x.reshape(-1, nt)
+        window = smooth_step((np.arange(nt) - steps) / (nt - steps)) if nt > steps else 1.0
         n_fft = _fft_size(self.pad * nt)
         w = 2 * np.pi * np.fft.rfftfreq(n_fft, self.dt)
         wt = unwarped(w, self.dt)
@@ -151,15 +173,19 @@ class TimeDispersion:
         live = np.nonzero((taper > 0) & ~quiet)[0]      # above the source's band the record holds nothing
         wt = wt[live]
         if velocity == "mean":
-            spec = dtft(x, self.dt, wt) / np.cos(wt * self.dt / 2)
+            grid, gain = Gridding.of(nt, self.dt, wt), 1 / np.cos(wt * self.dt / 2)
         elif velocity == "half":
-            spec = dtft(x, self.dt, wt, t0=self.dt / 2)
+            grid, gain = Gridding.of(nt, self.dt, wt, t0=self.dt / 2), 1.0
         else:
             raise ValueError(f"velocity {velocity!r}: 'mean' or 'half'")
-        full = np.zeros(x.shape[:-1] + (len(w),), complex)
-        full[..., live] = spec * taper[live] * np.exp(1j * (wt * self.delay_steps * self.dt
-                                                            - w[live] * self.delay))
-        return np.fft.irfft(full, n_fft)[..., :steps] / self.dt
+        gain = gain * taper[live] * np.exp(1j * (wt * self.delay_steps * self.dt - w[live] * self.delay))
+        out = np.empty((len(rows), steps))
+        full = np.zeros((min(CHUNK, len(rows)), len(w)), complex)
+        for a in range(0, len(rows), CHUNK):          # a few traces at a time: all in cache
+            chunk = rows[a:a + CHUNK]
+            full[:len(chunk), live] = (grid(chunk * window) * gain[:, None]).T
+            out[a:a + CHUNK] = np.fft.irfft(full[:len(chunk)], n_fft)[:, :steps]
+        return out.reshape(lead + (steps,)) / self.dt
 
 
 def _fft_size(n: int) -> int:
