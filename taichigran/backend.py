@@ -30,9 +30,32 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None =
     if threads is not None:
         kwargs["cpu_max_num_threads"] = threads
     fp = ti.f32 if precision == "f32" else ti.f64
+    before = _threads()
     with contextlib.redirect_stdout(io.StringIO()):                 # "[Taichi] Starting on arch"
         ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, **kwargs)
+    if running()[1] > 1:
+        _pin(sorted(_threads() - before))
     return running()[0]
+
+
+def _threads() -> set[int]:
+    """This process's threads (Linux ids; empty where /proc is missing)."""
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
+def _pin(threads: list[int]) -> None:
+    """Each thread that ti.init started (its CPU pool, in order, and its compile threads) to one core
+    of this process's in turn. A CPU launch's workers spin while they wait on a neighbour strip
+    (simulation/strips.py): woken together they may land on one core, and there they took 1.3-2.5 x
+    one worker's time until the kernel moved one away (docs/benchmarks.md, 'Workers on cores of
+    their own'). Threads that ended meanwhile are skipped."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_setaffinity") else []
+    for k, t in enumerate(threads if len(cores) > 1 else []):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(t, {cores[k % len(cores)]})
 
 
 def running() -> tuple[str, int]:

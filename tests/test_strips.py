@@ -62,7 +62,7 @@ def test_strips_step_as_the_fused_launches_whatever_the_threads(kind):
 
 def test_strips_are_a_reach_wide_at_least():
     """A grain's neighbours lie in its strip or the next ones: no strip is narrower than the reach,
-    however narrow asked, and the default strips hold STRIP_GRAINS grains or more."""
+    however narrow asked, and the default strips hold STRIP_GRAINS grains or more (two at least)."""
     scene = make_scene(packing={"width": 45e-3, "height": 45e-3}, receivers=RECEIVERS)
     model = model_mod.build_model(scene, build_packing(scene.packing, scene.material.diameter))
     reach = index_reach(model)

@@ -34,11 +34,12 @@ from taichigran.geometry.build import build_packing
 from taichigran.io.atomic import save_json
 from taichigran.io.paths import check_file, check_folder, check_image
 from taichigran.physics import lattice
-from taichigran.pipeline.run_scene import ONE_THREAD_BELOW, energy_period, simulate
+from taichigran.pipeline.run_scene import energy_period, simulate
 from taichigran.pipeline.scale import RANDOM_GRAINS, run_scale, scale_table
 from taichigran.simulation import fields, reference
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
+from taichigran.simulation.strips import ONE_THREAD_BELOW
 from taichigran.viz.bench_chart import bench_chart
 
 TABLE1 = scene_mod.Material()           # the grains of Table 1, from the one place for defaults

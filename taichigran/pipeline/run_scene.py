@@ -40,15 +40,11 @@ from taichigran.progress import Progress
 from taichigran.simulation import footprint, spectrum
 from taichigran.simulation import model as model_mod
 from taichigran.simulation.solver import Solver
-from taichigran.simulation.strips import STRIP_GRAINS
+from taichigran.simulation.strips import ONE_THREAD_BELOW
 from taichigran.viz.fit_plot import plot_fit
 from taichigran.viz.live import LiveView
 from taichigran.viz.movie import render_run
 from taichigran.viz.viewer import write_scene_viewer
-
-# Below this many grains a model is one strip (`simulation.strips`), so its steps take one thread
-# (docs/benchmarks.md, 'Strips of grains').
-ONE_THREAD_BELOW = 2 * STRIP_GRAINS
 
 
 @dataclass

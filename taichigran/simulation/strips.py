@@ -30,14 +30,15 @@ from taichigran.simulation.kernels import (
     step_grain,
 )
 
-STRIP_GRAINS = 2048        # least grains a strip (`Strips`): a step of it outlasts the items' hand-over
-MOST_STRIPS = 64
+STRIP_GRAINS = 1024        # grains a strip (`Strips`), two strips at least: a step of it outlasts the
+MOST_STRIPS = 64           # items' hand-over (docs/benchmarks.md, 'Workers on cores of their own')
+ONE_THREAD_BELOW = 512     # grains: below, a model's steps take one thread (its strips' steps are too short)
 
 
 class Strips:
     """The grains in `count` strips of `width` consecutive indices, for `strip_steps`, the CPU's
     launches: wide enough that a grain's neighbours lie in its own strip or the next ones (`reach`, the
-    largest |j - i| of a contact), and a strip of at least STRIP_GRAINS grains where there are enough.
+    largest |j - i| of a contact), and n / STRIP_GRAINS of them, at least two and at most MOST_STRIPS.
     `workers` tasks (at most one a strip) take the items (step, strip) in turn; `rows` [count + 1]
     i32: strip t's receivers are the trace rows rows[t] ... rows[t + 1] - 1 (`receiver_grains`,
     sorted); `single`: one strip (the nonlinear Hertz law, whose energy reads both buffers of the
@@ -52,7 +53,7 @@ class Strips:
         if single:
             width = n
         elif width is None:
-            width = -(-n // max(1, min(MOST_STRIPS, n // STRIP_GRAINS)))
+            width = -(-n // min(MOST_STRIPS, max(2, n // STRIP_GRAINS)))
         self.width = max(int(width), int(reach), 1)
         self.count = -(-n // self.width)
         self.workers = max(min(int(workers), self.count), 1)     # one strip: one worker
