@@ -1,10 +1,14 @@
 """The CPU's launches (`simulation.strips`): strips of grains handed to the threads
 step by step give the traces of launches that step every grain at once, and energy sums that do not
 depend on the thread count."""
+import os
+
 import numpy as np
 import pytest
 from conftest import make_scene
 
+from taichigran import backend
+from taichigran.backend import init_taichi
 from taichigran.geometry.build import build_packing
 from taichigran.pipeline.run_scene import prepare
 from taichigran.simulation import model as model_mod
@@ -95,3 +99,22 @@ def test_strips_with_turning_grains_open_contacts_and_realisations():
     for key in ("kinetic", "potential"):
         assert np.array_equal(two.energy[key], one.energy[key])
         assert np.abs(two.energy[key] - fused.energy[key]).max() < 1e-12 * np.abs(fused.energy[key]).max()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one core: nothing to spread the workers over")
+def test_the_workers_take_cores_of_their_own():
+    """A CPU launch's workers spin while they wait on a neighbour strip, so the threads that ti.init
+    starts are pinned one a core in turn (`backend._pin`): two threads, two cores. The launching
+    thread keeps every core; a thread that is gone is skipped."""
+    cores = os.sched_getaffinity(0)
+    before = backend._threads()
+    init_taichi("cpu", "f64", threads=2)
+    started = sorted(backend._threads() - before)
+    pinned = [os.sched_getaffinity(t) for t in started]
+    assert len(started) >= 2 and all(len(p) == 1 for p in pinned)
+    assert {c for p in pinned for c in p} == set(sorted(cores)[:min(len(cores), len(started))])
+    assert all(pinned[k] != pinned[k + 1] for k in range(len(pinned) - 1))   # neighbours apart
+    assert os.sched_getaffinity(0) == cores
+    backend._pin([2 ** 22 + 12345])                     # no such thread: skipped
+    init_taichi("cpu", "f64", threads=1)                # one thread: nothing to spread
+    assert all(os.sched_getaffinity(t) == cores for t in sorted(backend._threads() - before - set(started)))
