@@ -76,6 +76,22 @@ def test_many_items_a_phase_on_two_threads_give_the_one_launch_a_step_packing():
     assert single[2][0] == 437 and not single[2][1]               # the second case: cut, not relaxed
 
 
+def test_items_of_any_size_give_the_same_packing(monkeypatch):
+    """A work item groups blocks and nothing else (`fire.Fields.item`): items of one block, the default
+    (4), and one item a phase holding every block give the same packing on two workers, bit for bit."""
+    xy0, r, box, _ = placement(side=25e-3)
+    limits = dict(max_steps=300, grow_steps=100)
+    default = relax_on(2, xy0, r, box, **limits)
+    for least, a_worker in ((1, 10 ** 6), (10 ** 6, 8)):
+        monkeypatch.setattr(fire, "ITEM", least)
+        monkeypatch.setattr(fire, "ITEMS_A_WORKER", a_worker)
+        s, _ = fields_on(2, xy0, r, box)
+        assert s.item == (1 if least == 1 else 10 ** 6) and s.nb > 8
+        other = relax_on(2, xy0, r, box, **limits)
+        np.testing.assert_array_equal(other[0], default[0])
+        assert other[1:] == default[1:]
+
+
 def test_more_workers_than_threads_wait_for_no_one_and_give_the_same_packing():
     """Four tasks on one thread run one after the other: the first takes every item in order (a wait
     is only on items taken before, by a running worker), the others find none left: no deadlock."""

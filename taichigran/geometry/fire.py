@@ -51,6 +51,8 @@ from taichigran.geometry.fire_kernels import (
     DT_MAX,
     DT_MIN,
     FIRE,
+    ITEM,
+    ITEMS_A_WORKER,
     NO_FORCE,
     NO_FORCE_BELOW,
     R_MAX,
@@ -76,7 +78,7 @@ GROW_STEPS = 2000          # FIRE steps over which the radii grow to their final
 TOLERANCE = 1e-6           # equilibrium: max |net force| < TOLERANCE x mean contact force
 MAX_STEPS = 400_000
 CHECK = 50                 # steps between the host's looks at the device (progress, stop)
-SERIAL_BELOW = 20_000      # fewer grains relax on one CPU thread (a launch waking a second costs more)
+SERIAL_BELOW = 4_000       # fewer grains relax on one CPU thread (handing items over costs more than it splits)
 STEPS_PER_ROOT = 200       # the ETA's guess: about this many steps times sqrt(N) (measured 140-190)
 
 @dataclass(frozen=True)
@@ -143,6 +145,14 @@ class Fields:
     ctl: object
     sync: object
     scales: object = None
+
+    @property
+    def item(self) -> int:
+        """Blocks a work item of the CPU's launches (`fire_kernels._steps`): ITEMS_A_WORKER items a
+        worker in each phase, ITEM blocks at least. Items group blocks only: the arithmetic is the
+        same whatever their size. Larger items hand over less: 1e5 grains on two threads 65-66 s
+        with 25 or 13 items a phase against 74 s with 49 and 79 s with 195 (docs/benchmarks.md)."""
+        return max(ITEM, -(-self.nb // (ITEMS_A_WORKER * self.workers)))
 
 
 def allocate(xy: np.ndarray, r: np.ndarray, mass: np.ndarray, g: Grid) -> Fields:

@@ -16,7 +16,8 @@ from taichigran.backend import CPU_TASK
 SKIN = 0.15                # Verlet skin, in diameters D
 SLOTS = 16                 # neighbour-list slots per grain
 BLOCK = 128                # grains per block of the deterministic reductions
-ITEM = 4                   # blocks a work item of the CPU's launches of many steps (`_steps`)
+ITEM = 4                   # blocks a work item of the CPU's launches of many steps (`_steps`), at least:
+ITEMS_A_WORKER = 8         # a phase is this many items a worker (`fire.Fields.item`)
 # FIRE parameters (Bitzek et al. 2006); time steps in units of sqrt(m_min / k)
 FIRE = {"dt0": 0.05, "dt_max": 0.5, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alpha0": 0.1,
         "f_alpha": 0.99}
@@ -281,9 +282,9 @@ def wait_for(s: ti.template(), counter, target) -> ti.i32:
 @ti.kernel
 def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_steps: ti.i32):
     """FIRE steps k0 ... k0 + count - 1 on the CPU in one launch, one task a worker (`s.workers`), the
-    lists up to date. Each step is 2 ni + 2 items, taken in order from a counter: ni items of ITEM
+    lists up to date. Each step is 2 ni + 2 items, taken in order from a counter: ni items of s.item
     blocks' forces, the control (the blocks' sums in order and `control`, as `_step` does), ni items
-    of ITEM blocks' moves, and the check whether the next step needs new lists. An item waits for the
+    of s.item blocks' moves, and the check whether the next step needs new lists. An item waits for the
     items before it that it needs (the control for the forces, a move for the control, the check for
     the moves, the next forces for the check), all taken earlier by running workers: no deadlock, and
     one worker alone takes them in order. The launch stops when the packing is relaxed or the next
@@ -296,7 +297,7 @@ def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_
     for w in range(s.workers * CPU_TASK):      # one task a worker (`backend.CPU_TASK`)
         while w % CPU_TASK == 0:
             item = ti.atomic_add(s.sync[CLAIMED, 0], 1)
-            ni = (s.nb + ITEM - 1) // ITEM
+            ni = (s.nb + s.item - 1) // s.item
             per = 2 * ni + 2
             if item >= count * per:
                 break
@@ -305,7 +306,7 @@ def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_
             if r < ni:                                 # blocks' forces, once step j - 1 is checked
                 if wait_for(s, CHECKED, j):
                     break
-                for b in range(r * ITEM, ti.min(r * ITEM + ITEM, s.nb)):
+                for b in range(r * s.item, ti.min(r * s.item + s.item, s.nb)):
                     block_forces(s, b, s.scales[ti.min(k, grow_steps + 1)])
                 ti.atomic_add(s.sync[FORCED, 0], 1)
             elif r == ni:                              # the control, once every block has its forces
@@ -319,7 +320,7 @@ def _steps(s: ti.template(), k0: ti.i32, count: ti.i32, tolerance: ti.f64, grow_
             elif r <= 2 * ni:                          # blocks' moves, once the control is done
                 if wait_for(s, CONTROLLED, j + 1):
                     break
-                for b in range((r - ni - 1) * ITEM, ti.min((r - ni) * ITEM, s.nb)):
+                for b in range((r - ni - 1) * s.item, ti.min((r - ni) * s.item, s.nb)):
                     block_move(s, b)
                 ti.atomic_add(s.sync[MOVED, 0], 1)
             else:                                      # the check, once every block has moved
