@@ -33,7 +33,7 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None =
     before = _threads()
     with contextlib.redirect_stdout(io.StringIO()):                 # "[Taichi] Starting on arch"
         ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, **kwargs)
-    if running()[1] > 1:
+    if running()[1] >= len(_cores()) > 1:          # the process has its cores to itself
         _pin(sorted(_threads() - before))
     return running()[0]
 
@@ -46,13 +46,20 @@ def _threads() -> set[int]:
         return set()
 
 
+def _cores() -> list[int]:
+    """The cores this process may run on, where threads can be pinned (Linux); else none."""
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_setaffinity") else []
+
+
 def _pin(threads: list[int]) -> None:
     """Each thread that ti.init started (its CPU pool, in order, and its compile threads) to one core
     of this process's in turn. A CPU launch's workers spin while they wait on a neighbour strip
     (simulation/strips.py): woken together they may land on one core, and there they took 1.3-2.5 x
     one worker's time until the kernel moved one away (docs/benchmarks.md, 'Workers on cores of
-    their own'). Threads that ended meanwhile are skipped."""
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_setaffinity") else []
+    their own'). Only where Taichi runs as many threads as the process has cores: processes that
+    share the cores (a sweep's workers, `threads` < cores) would all pin to the first ones. Threads
+    that ended meanwhile are skipped."""
+    cores = _cores()
     for k, t in enumerate(threads if len(cores) > 1 else []):
         with contextlib.suppress(OSError):
             os.sched_setaffinity(t, {cores[k % len(cores)]})

@@ -104,17 +104,20 @@ def test_strips_with_turning_grains_open_contacts_and_realisations():
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one core: nothing to spread the workers over")
 def test_the_workers_take_cores_of_their_own():
     """A CPU launch's workers spin while they wait on a neighbour strip, so the threads that ti.init
-    starts are pinned one a core in turn (`backend._pin`): two threads, two cores. The launching
-    thread keeps every core; a thread that is gone is skipped."""
+    starts are pinned one a core in turn (`backend._pin`) where Taichi runs a thread a core; the
+    launching thread keeps every core; fewer threads than cores (a process sharing them) and one
+    thread pin nothing; a thread that is gone is skipped."""
     cores = os.sched_getaffinity(0)
     before = backend._threads()
-    init_taichi("cpu", "f64", threads=2)
+    init_taichi("cpu", "f64", threads=len(cores))
     started = sorted(backend._threads() - before)
     pinned = [os.sched_getaffinity(t) for t in started]
-    assert len(started) >= 2 and all(len(p) == 1 for p in pinned)
-    assert {c for p in pinned for c in p} == set(sorted(cores)[:min(len(cores), len(started))])
+    assert len(started) >= len(cores) and all(len(p) == 1 for p in pinned)
+    assert {c for p in pinned for c in p} == cores
     assert all(pinned[k] != pinned[k + 1] for k in range(len(pinned) - 1))   # neighbours apart
     assert os.sched_getaffinity(0) == cores
     backend._pin([2 ** 22 + 12345])                     # no such thread: skipped
-    init_taichi("cpu", "f64", threads=1)                # one thread: nothing to spread
-    assert all(os.sched_getaffinity(t) == cores for t in sorted(backend._threads() - before - set(started)))
+    for threads in {1, len(cores) - 1}:                 # sharing the cores, or one thread: no pins
+        seen = backend._threads()
+        init_taichi("cpu", "f64", threads=threads)
+        assert all(os.sched_getaffinity(t) == cores for t in sorted(backend._threads() - seen))
