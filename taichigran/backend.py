@@ -9,10 +9,13 @@ import contextlib
 import io
 import os
 
+from taichigran.errors import UserError
+
 ARCH_NAMES = ("cpu", "gpu", "cuda", "vulkan")
 CPU_ARCHS = ("x64", "arm64")           # what `init_taichi` returns when it runs on the CPU
 CPU_TASK = 512     # the CPU backend's largest block of a parallel loop: in `range(workers * CPU_TASK)`
                    # each multiple of CPU_TASK, a worker, falls in a task of its own
+THREADS_ENV = "TAICHIGRAN_THREADS"     # the CPU threads of a run that asks for none (`default_threads`)
 
 
 def _taichi():
@@ -23,19 +26,42 @@ def _taichi():
 
 
 def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None = None) -> str:
-    """(Re)initialise Taichi for one run; returns the arch Taichi actually uses."""
+    """(Re)initialise Taichi for one run on `threads` CPU threads (None: `default_threads`); returns
+    the arch Taichi actually uses."""
     ti = _taichi()
     archs = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
-    kwargs = {}
-    if threads is not None:
-        kwargs["cpu_max_num_threads"] = threads
+    threads = threads or default_threads()
     fp = ti.f32 if precision == "f32" else ti.f64
     before = _threads()
     with contextlib.redirect_stdout(io.StringIO()):                 # "[Taichi] Starting on arch"
-        ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, **kwargs)
-    if running()[1] >= len(_cores()) > 1:          # the process has its cores to itself
-        _pin(sorted(_threads() - before))
+        ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, cpu_max_num_threads=threads)
+    if running()[0] in CPU_ARCHS and threads == len(_core_ids()) > 1:   # a thread a core, ours alone
+        _pin(sorted(_threads() - before)[-threads:])   # Taichi 1.7: its compile threads, then the pool
     return running()[0]
+
+
+def default_threads() -> int:
+    """The CPU threads of a run that asks for none: $TAICHIGRAN_THREADS (a sweep's worker processes,
+    which share the cores, set it to their share), else one a core this process may use."""
+    value = os.environ.get(THREADS_ENV, "").strip()
+    if not value:
+        return cores()
+    if not value.isdigit() or int(value) < 1:
+        raise UserError(f"{THREADS_ENV}={value!r}: a whole number of CPU threads, 1 or more")
+    return int(value)
+
+
+def cores() -> int:
+    """How many cores this process may use (its affinity; the machine's where that is unknown)."""
+    return len(_core_ids()) or os.cpu_count() or 1
+
+
+def _core_ids() -> list[int]:
+    """The cores this process (its main thread) may run on, where threads can be pinned (Linux)."""
+    try:
+        return sorted(os.sched_getaffinity(os.getpid()))
+    except (AttributeError, OSError):
+        return []
 
 
 def _threads() -> set[int]:
@@ -46,20 +72,16 @@ def _threads() -> set[int]:
         return set()
 
 
-def _cores() -> list[int]:
-    """The cores this process may run on, where threads can be pinned (Linux); else none."""
-    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_setaffinity") else []
-
-
 def _pin(threads: list[int]) -> None:
-    """Each thread that ti.init started (its CPU pool, in order, and its compile threads) to one core
-    of this process's in turn. A CPU launch's workers spin while they wait on a neighbour strip
+    """Each of Taichi's CPU pool threads (the last `threads` ti.init starts: tests/test_strips.py
+    checks that they are the ones a launch runs on) to one core of this process's in turn. A CPU
+    launch's workers spin while they wait on a neighbour strip
     (simulation/strips.py): woken together they may land on one core, and there they took 1.3-2.5 x
     one worker's time until the kernel moved one away (docs/benchmarks.md, 'Workers on cores of
-    their own'). Only where Taichi runs as many threads as the process has cores: processes that
-    share the cores (a sweep's workers, `threads` < cores) would all pin to the first ones. Threads
-    that ended meanwhile are skipped."""
-    cores = _cores()
+    their own'). Only where Taichi runs a thread a core: with more threads, two pinned to one core
+    could take the same launch's tasks and never part; processes that share the cores (a sweep's
+    workers) would all pin to the first ones. Threads that ended meanwhile are skipped."""
+    cores = _core_ids()
     for k, t in enumerate(threads if len(cores) > 1 else []):
         with contextlib.suppress(OSError):
             os.sched_setaffinity(t, {cores[k % len(cores)]})
@@ -74,7 +96,7 @@ def running() -> tuple[str, int]:
 def cpu_workers(threads: int | None = None) -> int:
     """How many workers a launch of one task a worker may have: no more than Taichi's CPU threads
     (`threads`, or all it runs with) nor the cores this process may use (a waiting worker spins)."""
-    return max(1, min(threads or running()[1], len(os.sched_getaffinity(0))))
+    return max(1, min(threads or running()[1], cores()))
 
 
 def ensure_taichi(arch: str = "cpu"):

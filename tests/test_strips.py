@@ -5,10 +5,12 @@ import os
 
 import numpy as np
 import pytest
+import taichi as ti
 from conftest import make_scene
 
 from taichigran import backend
-from taichigran.backend import init_taichi
+from taichigran.backend import CPU_TASK, init_taichi
+from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.pipeline.run_scene import prepare
 from taichigran.simulation import model as model_mod
@@ -101,23 +103,59 @@ def test_strips_with_turning_grains_open_contacts_and_realisations():
         assert np.abs(two.energy[key] - fused.energy[key]).max() < 1e-12 * np.abs(fused.energy[key]).max()
 
 
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one core: nothing to spread the workers over")
+def busy_threads(tasks: int) -> list[int]:
+    """The threads of this process that a launch of `tasks` busy tasks ran on (their CPU time grew)."""
+    def cpu(t):
+        with open(f"/proc/self/task/{t}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[11])       # utime, in clock ticks
+    out = ti.field(ti.f64, shape=tasks)
+
+    @ti.kernel
+    def spin(n: ti.i32):
+        for w in range(tasks * CPU_TASK):
+            if w % CPU_TASK == 0:
+                a = 0.0
+                for k in range(n):
+                    a += ti.sin(a + k)
+                out[w // CPU_TASK] = a
+
+    spin(1)                                              # compiled (on the launching thread) first
+    ti.sync()
+    before = {t: cpu(t) for t in backend._threads()}
+    spin(20_000_000)
+    ti.sync()
+    return [t for t in before if cpu(t) > before[t] + 5]
+
+
+@pytest.mark.skipif(len(getattr(os, "sched_getaffinity", lambda _: ())(0)) < 2,
+                    reason="one core (or no affinity on this system): nothing to spread the workers over")
 def test_the_workers_take_cores_of_their_own():
-    """A CPU launch's workers spin while they wait on a neighbour strip, so the threads that ti.init
-    starts are pinned one a core in turn (`backend._pin`) where Taichi runs a thread a core; the
-    launching thread keeps every core; fewer threads than cores (a process sharing them) and one
-    thread pin nothing; a thread that is gone is skipped."""
+    """A CPU launch's workers spin while they wait on a neighbour strip, so Taichi's pool threads are
+    pinned one a core (`backend._pin`) where it runs a thread a core: the threads a launch of two busy
+    tasks runs on sit on two cores, one each; the launching thread keeps every core. More threads
+    than cores, or one, pin nothing; a thread that is gone is skipped."""
     cores = os.sched_getaffinity(0)
-    before = backend._threads()
     init_taichi("cpu", "f64", threads=len(cores))
-    started = sorted(backend._threads() - before)
-    pinned = [os.sched_getaffinity(t) for t in started]
-    assert len(started) >= len(cores) and all(len(p) == 1 for p in pinned)
-    assert {c for p in pinned for c in p} == cores
-    assert all(pinned[k] != pinned[k + 1] for k in range(len(pinned) - 1))   # neighbours apart
+    busy = busy_threads(2)
+    masks = [os.sched_getaffinity(t) for t in busy]
+    assert len(busy) == 2 and all(len(m) == 1 for m in masks) and masks[0] != masks[1]
     assert os.sched_getaffinity(0) == cores
     backend._pin([2 ** 22 + 12345])                     # no such thread: skipped
-    for threads in {1, len(cores) - 1}:                 # sharing the cores, or one thread: no pins
+    for threads in (1, 2 * len(cores)):
         seen = backend._threads()
         init_taichi("cpu", "f64", threads=threads)
         assert all(os.sched_getaffinity(t) == cores for t in sorted(backend._threads() - seen))
+
+
+def test_the_thread_count_of_a_run_that_asks_for_none(monkeypatch):
+    """One a core this process may use, or $TAICHIGRAN_THREADS (a sweep's workers share the cores);
+    a value that is not a count is refused in one line that names it."""
+    monkeypatch.delenv(backend.THREADS_ENV, raising=False)
+    assert backend.default_threads() == backend.cores() >= 1
+    monkeypatch.setenv(backend.THREADS_ENV, "1")
+    init_taichi("cpu", "f64")
+    assert backend.running()[1] == 1
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(backend.THREADS_ENV, bad)
+        with pytest.raises(UserError, match=f"TAICHIGRAN_THREADS='{bad}': a whole number of CPU threads"):
+            backend.default_threads()

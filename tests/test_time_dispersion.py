@@ -183,6 +183,24 @@ def test_dtft_at_any_frequency_is_the_direct_sum():
         assert np.max(abs(td.dtft(x, dt, w, t0=dt / 2) - direct.T)) < 1e-9 * np.max(abs(direct))
 
 
+@pytest.mark.parametrize("velocity", ["mean", "half"])
+def test_traces_are_corrected_alike_in_any_batch(velocity):
+    """The inverse transform takes CHUNK traces at a time: 2 x 19 traces (two full chunks and a short
+    one) give each trace's correction alone, to round-off, and keep the leading shape."""
+    t = td.TimeDispersion(dt=2.5e-7, omega_max=5e6, frequency=400e3, delay=3e-6)
+    steps = 180
+    nt = steps + t.extra_steps
+    rng = np.random.default_rng(3)
+    tn = np.arange(nt) * t.dt
+    x = np.stack([[ricker(tn, 400e3, 3e-6 + rng.uniform(0, 20e-6)) * rng.uniform(-1, 1) for _ in range(2)]
+                  for _ in range(19)])                               # [19, 2, nt]
+    assert x.shape[0] * x.shape[1] > 2 * td.CHUNK
+    batch = t.correct(x, steps, velocity=velocity)
+    alone = np.stack([[t.correct(x[r, c], steps, velocity=velocity) for c in range(2)] for r in range(19)])
+    assert batch.shape == (19, 2, steps) and abs(batch).max() > 0
+    assert np.max(abs(batch - alone)) < 1e-13 * np.max(abs(alone))
+
+
 def test_dashpots_of_a_corrected_run_are_scaled_to_be_exact_at_the_source_frequency():
     """The mid-step dashpot acts as c cos(w~ dt / 2) at W: a corrected run steps it as c times
     damping_factor = 1 / sqrt(1 - (pi f dt)^2) (recorded in summary.json), which on a 20 mm dashpot

@@ -150,8 +150,9 @@ class Fields:
     def item(self) -> int:
         """Blocks a work item of the CPU's launches (`fire_kernels._steps`): ITEMS_A_WORKER items a
         worker in each phase, ITEM blocks at least. Items group blocks only: the arithmetic is the
-        same whatever their size. Larger items hand over less: 1e5 grains on two threads 65-66 s
-        with 25 or 13 items a phase against 74 s with 49 and 79 s with 195 (docs/benchmarks.md)."""
+        same whatever their size. Larger items hand over less: 1e5 grains on two threads 66.8 s with
+        this rule's 16 items a phase, 65-66 s with 25 or 13, 74 s with 49, 79 s with 195 (4 blocks an
+        item before; docs/benchmarks.md)."""
         return max(ITEM, -(-self.nb // (ITEMS_A_WORKER * self.workers)))
 
 

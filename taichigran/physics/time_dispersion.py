@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 SILENT = 1e-13                         # of its peak: the source's spectrum above its band is nothing
-CHUNK = 16     # traces transformed at a time: 6 against 31 ms for 192 traces (docs/time_dispersion.md)
+CHUNK = 16     # traces transformed at a time: 192 traces' first call 6-8 against 12-31 ms (docs/time_dispersion.md)
 
 
 def warped(omega_tilde, dt: float):

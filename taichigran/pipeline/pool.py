@@ -30,6 +30,8 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
+from taichigran.backend import THREADS_ENV
+
 PR_SET_PDEATHSIG = 1          # linux/prctl.h
 PARENT_POLL = 0.5             # s between a worker's looks at its parent
 STOP_WAIT = 3.0               # s a stopped worker has to end on SIGTERM before SIGKILL
@@ -38,10 +40,12 @@ STOP_WAIT = 3.0               # s a stopped worker has to end on SIGTERM before 
 class WorkerPool:
     """``with WorkerPool(n) as pool: for result in pool.map_unordered(fn, items): ...``"""
 
-    def __init__(self, n_proc: int):
+    def __init__(self, n_proc: int, threads: int | None = None):
+        """`n_proc` worker processes, each running `threads` CPU threads where a run asks for none
+        ($TAICHIGRAN_THREADS: a packing's relaxation too, `backend.default_threads`)."""
         with _sigint_held():            # the executor starts multiprocessing's resource tracker here
             self.executor = ProcessPoolExecutor(max_workers=n_proc, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=_worker_start, initargs=(os.getpid(),))
+                                                initializer=_worker_start, initargs=(os.getpid(), threads))
 
     def map_unordered(self, fn, items):
         """fn(item) for every item on the workers; the results as they come."""
@@ -89,9 +93,11 @@ def _sigint_held():
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
-def _worker_start(parent: int) -> None:
+def _worker_start(parent: int, threads: int | None = None) -> None:
     """In each worker, first: Ctrl-C is the parent's to handle (one held back since the start is dropped
-    here); exit when the parent is gone."""
+    here); exit when the parent is gone; `threads` CPU threads where a run asks for none."""
+    if threads:
+        os.environ[THREADS_ENV] = str(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_now)
     atexit.register(signal.signal, signal.SIGTERM, signal.SIG_IGN)   # Python resets it as it exits, then

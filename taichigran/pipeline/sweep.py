@@ -28,13 +28,13 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import os
 import shutil
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
+from taichigran import backend
 from taichigran.analysis.fit_run import fit_run
 from taichigran.analysis.mfp_map import format_map, format_spreads, map_rows
 from taichigran.config import scene as scene_mod
@@ -186,7 +186,8 @@ def _run(sweep: Sweep, workers, client, progress, cluster: str) -> dict:
     try:
         if todo:
             _execute(packing_tasks([t for t in todo if states[t["label"]] != "fit"]), todo, results,
-                     client=client, workers=workers, n_proc=n_proc, progress=progress, name=sweep.name)
+                     client=client, workers=workers, n_proc=n_proc, threads=threads, progress=progress,
+                     name=sweep.name)
     except KeyboardInterrupt:
         interrupted = True
     actions = _actions(states, results)
@@ -242,7 +243,7 @@ def connect(scheduler):
 def _pool(n_points: int, workers: int | None, scheduler) -> tuple[int, int | None]:
     """Worker processes (at most one per point) and threads per worker (cores / processes); a Dask
     cluster chooses its own threads."""
-    cores = os.cpu_count() or 1
+    cores = backend.cores()
     n_workers = None if scheduler is not None else cores if workers is None else workers
     n_proc = max(1, min(n_workers or 1, n_points))
     return n_proc, (max(1, cores // n_proc) if scheduler is None else None)
@@ -313,7 +314,7 @@ def _say(enabled, line):
         print(line, file=sys.stderr, flush=True)
 
 
-def _execute(pack_tasks, tasks, results: list, *, client, workers, n_proc, progress, name):
+def _execute(pack_tasks, tasks, results: list, *, client, workers, n_proc, threads, progress, name):
     """The packing tasks, then the points; each point's result appended to `results` as it comes, so
     that an interrupted sweep keeps what finished."""
     total, t0 = len(tasks), time.perf_counter()
@@ -332,7 +333,7 @@ def _execute(pack_tasks, tasks, results: list, *, client, workers, n_proc, progr
         for t in tasks:
             report(point_task(t))
     else:
-        with WorkerPool(n_proc) as pool:      # Ctrl-C here ends the workers (pipeline.pool)
+        with WorkerPool(n_proc, threads) as pool:      # Ctrl-C here ends the workers (pipeline.pool)
             for _ in pool.map_unordered(prebuild_task, pack_tasks):
                 pass
             for r in pool.map_unordered(point_task, tasks):
