@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from taichigran.backend import THREADS_ENV, cores
 from taichigran.pipeline import sweep as sweep_mod
 from taichigran.pipeline.pool import STOP_WAIT, WorkerPool
 
@@ -164,3 +165,16 @@ def test_an_idle_worker_ends_through_its_handler():
     pool.stop()
     assert wait_for(lambda: not workers[0].is_alive(), 1) and time.monotonic() - t0 < STOP_WAIT
     assert [w.exitcode for w in workers] == [1]
+
+
+def test_a_sweeps_workers_run_their_share_of_the_cores():
+    """A sweep's worker processes share the cores: each runs `threads` of them where a run (a packing's
+    relaxation too) asks for none (TAICHIGRAN_THREADS, `backend.default_threads`), and the sweep counts
+    the cores this process may use."""
+    with WorkerPool(2, threads=3) as pool:
+        assert list(pool.map_unordered(os.getenv, [THREADS_ENV] * 2)) == ["3", "3"]
+    with WorkerPool(1) as pool:
+        assert list(pool.map_unordered(os.getenv, [THREADS_ENV])) == [os.environ.get(THREADS_ENV)]
+    n_proc, threads = sweep_mod._pool(n_points=64, workers=None, scheduler=None)
+    assert n_proc == cores() and threads == 1
+    assert sweep_mod._pool(n_points=1, workers=None, scheduler=None) == (1, cores())
