@@ -16,6 +16,7 @@ CPU_ARCHS = ("x64", "arm64")           # what `init_taichi` returns when it runs
 CPU_TASK = 512     # the CPU backend's largest block of a parallel loop: in `range(workers * CPU_TASK)`
                    # each multiple of CPU_TASK, a worker, falls in a task of its own
 THREADS_ENV = "TAICHIGRAN_THREADS"     # the CPU threads of a run that asks for none (`default_threads`)
+MOST_THREADS = 1024
 
 
 def _taichi():
@@ -36,7 +37,9 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None =
     with contextlib.redirect_stdout(io.StringIO()):                 # "[Taichi] Starting on arch"
         ti.init(arch=archs[arch], default_fp=fp, log_level=ti.WARN, cpu_max_num_threads=threads)
     if running()[0] in CPU_ARCHS and threads == len(_core_ids()) > 1:   # a thread a core, ours alone
-        _pin(sorted(_threads() - before)[-threads:])   # Taichi 1.7: its compile threads, then the pool
+        # Taichi 1.7 starts its compile threads, then the pool (ids rise as threads start; one started
+        # meanwhile by another thread of ours could be taken for the pool's: none does so)
+        _pin(sorted(_threads() - before)[-threads:])
     return running()[0]
 
 
@@ -46,8 +49,8 @@ def default_threads() -> int:
     value = os.environ.get(THREADS_ENV, "").strip()
     if not value:
         return cores()
-    if not value.isdigit() or int(value) < 1:
-        raise UserError(f"{THREADS_ENV}={value!r}: a whole number of CPU threads, 1 or more")
+    if not (value.isascii() and value.isdecimal()) or not 1 <= int(value) <= MOST_THREADS:
+        raise UserError(f"{THREADS_ENV}={value!r}: a whole number of CPU threads from 1 to {MOST_THREADS}")
     return int(value)
 
 
@@ -82,7 +85,7 @@ def _pin(threads: list[int]) -> None:
     could take the same launch's tasks and never part; processes that share the cores (a sweep's
     workers) would all pin to the first ones. Threads that ended meanwhile are skipped."""
     cores = _core_ids()
-    for k, t in enumerate(threads if len(cores) > 1 else []):
+    for k, t in enumerate(threads):
         with contextlib.suppress(OSError):
             os.sched_setaffinity(t, {cores[k % len(cores)]})
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from taichigran.analysis import fit_run as fit_run_mod
+from taichigran.backend import default_threads
 from taichigran.config import scene as scene_mod
 from taichigran.config.fit import MODELS
 from taichigran.config.validate import parse_overrides
@@ -402,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        default_threads()                      # $TAICHIGRAN_THREADS checked before any work
         return int(args.func(args) or 0)
     except UserError as err:
         print(f"taichigran: error: {err}", file=sys.stderr)

@@ -1,6 +1,7 @@
 """The CPU's launches (`simulation.strips`): strips of grains handed to the threads
 step by step give the traces of launches that step every grain at once, and energy sums that do not
 depend on the thread count."""
+import json
 import os
 
 import numpy as np
@@ -10,6 +11,7 @@ from conftest import make_scene
 
 from taichigran import backend
 from taichigran.backend import CPU_TASK, init_taichi
+from taichigran.cli import main
 from taichigran.errors import UserError
 from taichigran.geometry.build import build_packing
 from taichigran.pipeline.run_scene import prepare
@@ -135,10 +137,13 @@ def test_the_workers_take_cores_of_their_own():
     tasks runs on sit on two cores, one each; the launching thread keeps every core. More threads
     than cores, or one, pin nothing; a thread that is gone is skipped."""
     cores = os.sched_getaffinity(0)
+    before = backend._threads()
     init_taichi("cpu", "f64", threads=len(cores))
     busy = busy_threads(2)
     masks = [os.sched_getaffinity(t) for t in busy]
     assert len(busy) == 2 and all(len(m) == 1 for m in masks) and masks[0] != masks[1]
+    idle = sorted(backend._threads() - before - set(busy))       # the compile threads among them
+    assert idle and all(os.sched_getaffinity(t) == cores for t in idle)
     assert os.sched_getaffinity(0) == cores
     backend._pin([2 ** 22 + 12345])                     # no such thread: skipped
     for threads in (1, 2 * len(cores)):
@@ -155,7 +160,41 @@ def test_the_thread_count_of_a_run_that_asks_for_none(monkeypatch):
     monkeypatch.setenv(backend.THREADS_ENV, "1")
     init_taichi("cpu", "f64")
     assert backend.running()[1] == 1
-    for bad in ("0", "two", "-1"):
+    for bad in ("0", "two", "-1", "\u00b2", "1025"):
         monkeypatch.setenv(backend.THREADS_ENV, bad)
-        with pytest.raises(UserError, match=f"TAICHIGRAN_THREADS='{bad}': a whole number of CPU threads"):
+        with pytest.raises(UserError, match="TAICHIGRAN_THREADS=.*: a whole number of CPU threads from 1 to 1024"):
             backend.default_threads()
+
+
+def test_a_bad_thread_count_stops_any_run_before_it_starts(monkeypatch, tmp_path, capsys):
+    """$TAICHIGRAN_THREADS is checked before any verb's work, even where the run would take one
+    thread (a scene under ONE_THREAD_BELOW grains): one line, status 2, no run folder; a run records
+    the threads Taichi ran."""
+    scene = tmp_path / "small.toml"
+    scene.write_text(SMALL)
+    monkeypatch.setenv(backend.THREADS_ENV, "abc")
+    assert main(["scene", str(scene), "--no-render", "--no-fit", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["taichigran: error: TAICHIGRAN_THREADS='abc': a whole number of CPU threads from 1 to 1024"]
+    assert not (tmp_path / "run").exists()
+    monkeypatch.setenv(backend.THREADS_ENV, "2")
+    assert main(["scene", str(scene), "--no-render", "--no-fit", "--quiet", "--out", str(tmp_path / "run")]) == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["threads"] == 1    # under 512 grains
+
+
+SMALL = """name = "small"
+[packing]
+width = 6e-3
+height = 4e-3
+[boundary]
+kind = "rigid"
+[source]
+frequency = 400e3
+position = [3e-3, 2e-3]
+[[receivers]]
+position = [4.5e-3, 2e-3]
+[run]
+duration = 10e-6
+[output]
+frame_interval = 0.0
+"""

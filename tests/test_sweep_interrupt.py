@@ -175,6 +175,12 @@ def test_a_sweeps_workers_run_their_share_of_the_cores():
         assert list(pool.map_unordered(os.getenv, [THREADS_ENV] * 2)) == ["3", "3"]
     with WorkerPool(1) as pool:
         assert list(pool.map_unordered(os.getenv, [THREADS_ENV])) == [os.environ.get(THREADS_ENV)]
-    n_proc, threads = sweep_mod._pool(n_points=64, workers=None, scheduler=None)
-    assert n_proc == cores() and threads == 1
+    assert sweep_mod._pool(n_points=4 * cores(), workers=None, scheduler=None) == (cores(), 1)
     assert sweep_mod._pool(n_points=1, workers=None, scheduler=None) == (1, cores())
+
+
+def test_a_sweep_counts_the_cores_it_may_use(monkeypatch):
+    """A process held to one core (taskset, a container's CPU set) runs one worker of one thread,
+    however many cores the machine has."""
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert cores() == 1 and sweep_mod._pool(n_points=8, workers=None, scheduler=None) == (1, 1)

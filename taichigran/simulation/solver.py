@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import taichi as ti
 
-from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi
+from taichigran.backend import CPU_ARCHS, cpu_workers, init_taichi, running
 from taichigran.errors import SimulationError
 from taichigran.simulation import kernels
 from taichigran.simulation.fields import ModelFields, index_reach, offset_patterns, stepped_share, wake_table
@@ -73,7 +73,8 @@ class Solver:
         self.fused = self.arch not in CPU_ARCHS if fused is None else fused
         if not self.fused and self.arch not in CPU_ARCHS:
             raise ValueError(f"Solver: strips are the CPU's launches; on {self.arch} the steps are fused")
-        self.precision, self.threads = precision, threads
+        self.precision = precision
+        self.threads = running()[1] if self.arch in CPU_ARCHS else threads     # as Taichi runs them
         self.K = steps_per_launch
         self.correction = correction
         self.stepped = steps + (correction.extra_steps if correction else 0)
