@@ -127,36 +127,36 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
     opened = 0.0                               # contacts found open (counted with `count_open`)
     if ti.static(sc.paired):
         f = sc.k_n * paired_normal_force(sc, model, state, b, i, ui)
-    for s in ti.static(range(sc.slots if sc.per_slot else 0)):     # empty slots: j = i, n0 = 0
+    for s in ti.static(range(sc.slots if sc.per_slot else 0)):
         j = neighbour(sc, model, i, s)
-        n0 = ti.Vector([0.0, 0.0], dt=sc.real)
-        if ti.static(sc.lattice):
-            n0 = ti.Vector(LATTICE_NORMALS[s], dt=sc.real)
-        else:
-            n0 = model.normal[i, s]
-        du = state.u[b, j] - ui
-        closed = True
-        if ti.static(sc.nonlinear):            # the Hertz law itself, prestress included (`hertz_slot`)
-            fh, closed, ph = hertz_slot(model, i, j, s, n0, du)
-            f += fh
-            pot += 0.5 * ph                    # each contact sits in both grains' tables
-            if ti.static(count_open):
-                if not closed and j > i:
-                    opened += 1.0
-        elif ti.static(not sc.paired):
-            stretch = n0.dot(du)
-            if ti.static(sc.contact_law):
-                if stretch > model.overlap[i, s]:
-                    stretch = model.overlap[i, s]
-                    if ti.static(count_open):
-                        if j > i:              # each contact once (it sits in both grains' tables)
-                            opened += 1.0
-            if ti.static(sc.per_contact):
-                f += model.springs[i, s][0] * stretch * n0
+        if j != i:                             # an empty slot (j = i, n0 = 0) adds nothing
+            n0 = ti.Vector([0.0, 0.0], dt=sc.real)
+            if ti.static(sc.lattice):
+                n0 = ti.Vector(LATTICE_NORMALS[s], dt=sc.real)
             else:
-                f += sc.k_n * stretch * n0
-        if ti.static(sc.rotation):
-            if j != i:                         # an empty slot has no tangential spring
+                n0 = model.normal[i, s]
+            du = state.u[b, j] - ui
+            closed = True
+            if ti.static(sc.nonlinear):            # the Hertz law itself, prestress included (`hertz_slot`)
+                fh, closed, ph = hertz_slot(model, i, j, s, n0, du)
+                f += fh
+                pot += 0.5 * ph                    # each contact sits in both grains' tables
+                if ti.static(count_open):
+                    if not closed and j > i:
+                        opened += 1.0
+            elif ti.static(not sc.paired):
+                stretch = n0.dot(du)
+                if ti.static(sc.contact_law):
+                    if stretch > model.overlap[i, s]:
+                        stretch = model.overlap[i, s]
+                        if ti.static(count_open):
+                            if j > i:              # each contact once (it sits in both grains' tables)
+                                opened += 1.0
+                if ti.static(sc.per_contact):
+                    f += model.springs[i, s][0] * stretch * n0
+                else:
+                    f += sc.k_n * stretch * n0
+            if ti.static(sc.rotation):
                 t0 = ti.Vector([-n0[1], n0[0]])
                 slip = t0.dot(du) - model.radius[i] * state.theta[b, i] - model.radius[j] * state.theta[b, j]
                 if closed:                     # (nonlinear Hertz: an open contact has none either)
@@ -173,12 +173,12 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
                 else:
                     if ti.static(sc.nonlinear and count_open):    # stepping: it closes again unstrained
                         state.slip_ref[i, s] = slip
-        if ti.static((sc.k_g != 0.0 or sc.per_contact) and not sc.nonlinear):   # prestress (0: empty slots)
-            tg = ti.Vector([-n0[1], n0[0]])
-            if ti.static(sc.per_contact):
-                f += model.springs[i, s][2] * tg.dot(du) * tg
-            else:
-                f += sc.k_g * tg.dot(du) * tg
+            if ti.static((sc.k_g != 0.0 or sc.per_contact) and not sc.nonlinear):   # prestress
+                tg = ti.Vector([-n0[1], n0[0]])
+                if ti.static(sc.per_contact):
+                    f += model.springs[i, s][2] * tg.dot(du) * tg
+                else:
+                    f += sc.k_g * tg.dot(du) * tg
     if ti.static(sc.walls and not sc.contact_law and not sc.nonlinear):
         f -= model.wall_k[i] * ui
     if ti.static(sc.walls and sc.nonlinear):       # each wall contact under the Hertz law too
