@@ -129,7 +129,7 @@ def contact_force(sc: ti.template(), model: ti.template(), state: ti.template(),
         f = sc.k_n * paired_normal_force(sc, model, state, b, i, ui)
     for s in ti.static(range(sc.slots if sc.per_slot else 0)):
         j = neighbour(sc, model, i, s)
-        if j != i:                             # an empty slot (j = i, n0 = 0) adds nothing
+        if j != i:                             # an empty slot (j = i: du = 0) adds nothing
             n0 = ti.Vector([0.0, 0.0], dt=sc.real)
             if ti.static(sc.lattice):
                 n0 = ti.Vector(LATTICE_NORMALS[s], dt=sc.real)

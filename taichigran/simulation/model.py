@@ -105,8 +105,9 @@ class Model:
         return bool(np.any(self.wall_k > 0))
 
     def neighbour_or_self(self) -> np.ndarray:
-        """[N, S] int32 neighbour table with empty slots pointing to the grain itself: with the zero
-        normal stored there, an empty slot adds no force and needs no branch in the kernels."""
+        """[N, S] int32 neighbour table with empty slots pointing to the grain itself: the step skips
+        such a slot (`kernels.contact_force`), and gathers over the table (the paired lattice force,
+        `spectrum`) read a zero displacement difference there."""
         nb = self.neighbour.astype(np.int32)
         empty = nb < 0
         nb[empty] = np.nonzero(empty)[0]
