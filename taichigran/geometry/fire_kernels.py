@@ -134,19 +134,22 @@ def grain_force(s: ti.template(), i, scale):
 
 
 @ti.func
-def block_forces(s: ti.template(), b, scale):
+def block_forces(s: ti.template(), b, scale, disp: ti.template() = False):
     """f of block b's grains and its partial sums `part`: F.v, |F|^2, |v|^2, max |F_i|,
-    max |x_i - xref_i|^2, contacts (each pair twice) and their overlaps."""
+    with `disp` max |x_i - xref_i|^2 (else 0: the move keeps its own, `partd`), contacts (each pair
+    twice) and their overlaps."""
     acc = ti.Vector([0.0] * SUMS, ti.f64)
     for i in range(b * BLOCK, ti.min((b + 1) * BLOCK, s.n)):
         fi, cnt, ovs = grain_force(s, i, scale)
         s.f[i] = fi
-        vi, dd = s.v[i], s.x[i] - s.xref[i]
+        vi = s.v[i]
         acc[POWER] += fi.dot(vi)
         acc[F2] += fi.dot(fi)
         acc[V2] += vi.dot(vi)
         acc[FMAX] = ti.max(acc[FMAX], fi.dot(fi))
-        acc[DISP2] = ti.max(acc[DISP2], dd.dot(dd))
+        if ti.static(disp):
+            dd = s.x[i] - s.xref[i]
+            acc[DISP2] = ti.max(acc[DISP2], dd.dot(dd))
         acc[CONTACTS] += cnt
         acc[OVERLAP] += ovs
     for c in ti.static(range(SUMS)):
@@ -344,7 +347,7 @@ def _forces(s: ti.template(), scale: ti.f64):
     """f from the overlaps and the walls, then their totals `sums` (`block_forces`)."""
     ti.loop_config(serialize=s.serial)
     for b in range(s.nb):                        # per block in parallel, then the blocks in order
-        block_forces(s, b, scale)
+        block_forces(s, b, scale, True)
     ti.loop_config(serialize=True)
     for _ in range(1):
         totals(s)
