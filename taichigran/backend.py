@@ -78,16 +78,16 @@ def _threads() -> set[int]:
 def _pin(threads: list[int]) -> None:
     """Each of Taichi's CPU pool threads (the last `threads` ti.init starts: tests/test_strips.py
     checks that they are the ones a launch runs on) to one core of this process's in turn. A CPU
-    launch's workers spin while they wait on a neighbour strip
-    (simulation/strips.py): woken together they may land on one core, and there they took 1.3-2.5 x
-    one worker's time until the kernel moved one away (docs/benchmarks.md, 'Workers on cores of
-    their own'). Only where Taichi runs a thread a core: with more threads, two pinned to one core
-    could take the same launch's tasks and never part; processes that share the cores (a sweep's
-    workers) would all pin to the first ones. Threads that ended meanwhile are skipped."""
-    cores = _core_ids()
+    launch's workers spin while they wait on a neighbour strip (simulation/strips.py): woken together
+    they may land on one core, and there they took 1.3-2.5 x one worker's time until the kernel moved
+    one away (docs/benchmarks.md, 'Workers on cores of their own'). Only where Taichi runs a thread
+    a core: with more threads, two pinned to one core could take the same launch's tasks and never
+    part; processes that share the cores (a sweep's workers) would all pin to the first ones.
+    Threads that ended meanwhile are skipped."""
+    ids = _core_ids()
     for k, t in enumerate(threads):
         with contextlib.suppress(OSError):
-            os.sched_setaffinity(t, {cores[k % len(cores)]})
+            os.sched_setaffinity(t, {ids[k % len(ids)]})
 
 
 def running() -> tuple[str, int]:

@@ -72,3 +72,28 @@ def solver_from(model, scene, u, theta, v=None, omega=None, steps=1, strips=Fals
         solver.state.v.from_numpy(v)
         solver.state.omega.from_numpy(omega)
     return solver
+
+
+TINY_SCENE = """
+name = '{name}'
+[packing]
+width = 6e-3
+height = 4e-3
+[boundary]
+kind = "rigid"
+[source]
+position = [3e-3, 2e-3]
+[[receivers]]
+position = [5e-3, 2e-3]
+[run]
+duration = 4e-6
+[output]
+frame_interval = 1e-6
+"""
+
+
+def scene_file(folder, name="tiny"):
+    """A scene file of a few dozen grains named `name` (4 us, frames every 1 us) in `folder`."""
+    path = folder / f"{name.replace('/', '_').strip('.') or 'dot'}.toml"
+    path.write_text(TINY_SCENE.format(name=name))
+    return path

@@ -3,31 +3,9 @@ line, exit 2, nothing written), and a run folder that holds one run (issue 11, i
 import os
 
 import pytest
+from conftest import TINY_SCENE, scene_file
 
 from taichigran.cli import main
-
-SCENE = """
-name = '{name}'
-[packing]
-width = 6e-3
-height = 4e-3
-[boundary]
-kind = "rigid"
-[source]
-position = [3e-3, 2e-3]
-[[receivers]]
-position = [5e-3, 2e-3]
-[run]
-duration = 4e-6
-[output]
-frame_interval = 1e-6
-"""
-
-
-def scene_file(folder, name="tiny"):
-    path = folder / f"{name.replace('/', '_').strip('.') or 'dot'}.toml"
-    path.write_text(SCENE.format(name=name))
-    return path
 
 
 def one_line_error(capsys):
@@ -167,7 +145,7 @@ def test_compare_out_is_checked_before_drawing(tmp_path, monkeypatch, capsys):
 
 def fitted_scene(folder, boundary="rigid"):
     path = folder / f"fitted_{boundary}.toml"
-    path.write_text(SCENE.format(name="fitted").replace('kind = "rigid"', f'kind = "{boundary}"')
+    path.write_text(TINY_SCENE.format(name="fitted").replace('kind = "rigid"', f'kind = "{boundary}"')
                     + '\n[fit]\nmodel = "free"\n')
     return path
 

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 import taichi as ti
-from conftest import make_scene
+from conftest import make_scene, scene_file
 
 from taichigran import backend
 from taichigran.backend import CPU_TASK, init_taichi
@@ -170,8 +170,7 @@ def test_a_bad_thread_count_stops_any_run_before_it_starts(monkeypatch, tmp_path
     """$TAICHIGRAN_THREADS is checked before any verb's work, even where the run would take one
     thread (a scene under ONE_THREAD_BELOW grains): one line, status 2, no run folder; a run records
     the threads Taichi ran."""
-    scene = tmp_path / "small.toml"
-    scene.write_text(SMALL)
+    scene = scene_file(tmp_path, "small")
     monkeypatch.setenv(backend.THREADS_ENV, "abc")
     assert main(["scene", str(scene), "--no-render", "--no-fit", "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -180,21 +179,3 @@ def test_a_bad_thread_count_stops_any_run_before_it_starts(monkeypatch, tmp_path
     monkeypatch.setenv(backend.THREADS_ENV, "2")
     assert main(["scene", str(scene), "--no-render", "--no-fit", "--quiet", "--out", str(tmp_path / "run")]) == 0
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["threads"] == 1    # under 512 grains
-
-
-SMALL = """name = "small"
-[packing]
-width = 6e-3
-height = 4e-3
-[boundary]
-kind = "rigid"
-[source]
-frequency = 400e3
-position = [3e-3, 2e-3]
-[[receivers]]
-position = [4.5e-3, 2e-3]
-[run]
-duration = 10e-6
-[output]
-frame_interval = 0.0
-"""

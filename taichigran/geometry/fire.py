@@ -51,8 +51,6 @@ from taichigran.geometry.fire_kernels import (
     DT_MAX,
     DT_MIN,
     FIRE,
-    ITEM,
-    ITEMS_A_WORKER,
     NO_FORCE,
     NO_FORCE_BELOW,
     R_MAX,
@@ -79,6 +77,8 @@ TOLERANCE = 1e-6           # equilibrium: max |net force| < TOLERANCE x mean con
 MAX_STEPS = 400_000
 CHECK = 50                 # steps between the host's looks at the device (progress, stop)
 SERIAL_BELOW = 4_000       # fewer grains relax on one CPU thread (handing items over costs more than it splits)
+ITEM = 4                   # blocks a work item of the CPU's launches (`Fields.item`), at least;
+ITEMS_A_WORKER = 8         # a phase is this many items a worker
 STEPS_PER_ROOT = 200       # the ETA's guess: about this many steps times sqrt(N) (measured 140-190)
 
 @dataclass(frozen=True)

@@ -16,8 +16,6 @@ from taichigran.backend import CPU_TASK
 SKIN = 0.15                # Verlet skin, in diameters D
 SLOTS = 16                 # neighbour-list slots per grain
 BLOCK = 128                # grains per block of the deterministic reductions
-ITEM = 4                   # blocks a work item of the CPU's launches of many steps (`_steps`), at least:
-ITEMS_A_WORKER = 8         # a phase is this many items a worker (`fire.Fields.item`)
 # FIRE parameters (Bitzek et al. 2006); time steps in units of sqrt(m_min / k)
 FIRE = {"dt0": 0.05, "dt_max": 0.5, "n_min": 5, "f_inc": 1.1, "f_dec": 0.5, "alpha0": 0.1,
         "f_alpha": 0.99}
